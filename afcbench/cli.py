@@ -21,9 +21,16 @@ __all__ = ["main", "build_parser"]
 # Modules that contribute subcommands, in the order of ``afcbench --help``.
 _COMMAND_MODULES = (
     "afcbench.commands.simulate",
-    # "afcbench.report",
-    # "afcbench.router",
+    "afcbench.commands.sweep",
+    "afcbench.commands.tune",
+    "afcbench.report",
+    "afcbench.commands.recording",
+    "afcbench.router",
     "afcbench.commands.bench",
+    "dashboard.command",
+    "plant_emulator.process",
+    "controller.process",
+    "afcbench.launcher",
 )
 
 
@@ -33,7 +40,8 @@ def build_parser() -> argparse.ArgumentParser:
         description="Hardware-in-the-loop testbench for adaptive friction compensation.",
     )
     parser.add_argument("--version", action="version", version=f"afcbench {__version__}")
-    parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv: debug)")
+    parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-v: debug)")
+    parser.add_argument("-q", "--quiet", action="store_true", help="warnings and errors only")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name in _COMMAND_MODULES:
         importlib.import_module(name).register(subparsers)
@@ -43,7 +51,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
-    level = logging.WARNING - 10 * min(args.verbose, 2)
+    level = logging.WARNING if args.quiet else logging.INFO - 10 * min(args.verbose, 1)
     logging.basicConfig(level=level, format="%(asctime)s %(name)s %(levelname)s: %(message)s")
     try:
         return int(args.func(args) or 0)

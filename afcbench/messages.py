@@ -38,6 +38,8 @@ Scheme = Literal["adaptive", "sgn", "integral", "none"]
 
 # Friction levels above this are rejected as out of range (input units: V or normalised).
 MAX_FRICTION_LEVEL = 1.0e3
+# Commands beyond this magnitude are rejected before they reach the plant.
+MAX_COMMAND = 1.0e6
 
 
 class _Message(msgspec.Struct, kw_only=True, frozen=True, forbid_unknown_fields=True):
@@ -199,6 +201,8 @@ def _check_range(message: _Message) -> None:
         if times[0] < 0.0 or any(b < a for a, b in zip(times, times[1:])):
             raise MessageError("reference point times must be >= 0 and non-decreasing", kind="range")
     elif isinstance(message, (PlantState, PlantCommand, Telemetry)):
+        if isinstance(message, PlantCommand) and not -MAX_COMMAND <= message.u <= MAX_COMMAND:
+            raise MessageError(f"command u = {message.u:g} is outside [-{MAX_COMMAND:g}, {MAX_COMMAND:g}]", kind="range")
         if message.seq < 0:
             raise MessageError(f"seq {message.seq} must be >= 0", kind="range")
 

@@ -16,10 +16,15 @@ from __future__ import annotations
 import numpy as np
 from scipy.linalg import expm
 
-__all__ = ["ReferenceFilter"]
+__all__ = ["ReferenceFilter", "discretise"]
 
 
-def _discretise(a1: float, a0: float, Ts: float) -> tuple[float, ...]:
+def discretise(a1: float, a0: float, Ts: float) -> tuple[float, ...]:
+    """The exact one-sample update of the filter with poles ``(a1, a0)``.
+
+    Returns ``(p00, p01, p10, p11, g00, g10, g01, g11)``: ``Phi`` row by row, then the
+    columns ``Gamma0`` and ``Gamma1`` (the order :meth:`ReferenceFilter.advance` unpacks).
+    """
     block = np.zeros((4, 4))
     block[0, 1] = 1.0
     block[1, 0] = -a0
@@ -52,12 +57,12 @@ class ReferenceFilter:
         self.velocity = slope
         self._a1 = a1
         self._a0 = a0
-        self._c = _discretise(a1, a0, Ts)
+        self._c = discretise(a1, a0, Ts)
 
     def set_poles(self, *, a1: float, a0: float) -> None:
         if (a1, a0) != (self._a1, self._a0):
             self._a1, self._a0 = a1, a0
-            self._c = _discretise(a1, a0, self._Ts)
+            self._c = discretise(a1, a0, self._Ts)
 
     def reset(self, reference: float, slope: float) -> None:
         """Put the filter at rest on the reference (its steady state for a ramp)."""

@@ -69,6 +69,109 @@ def _bench_sim(args: argparse.Namespace) -> dict[str, Any]:
     }
 
 
+def _bench_loop(args: argparse.Namespace) -> dict[str, Any]:
+    """The real bench (router, controller, emulator as processes) for a while; its figures."""
+    import socket
+    import subprocess
+    import sys
+
+    from afcbench.launcher import wait_for_tcp
+
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    endpoint = f"tcp/127.0.0.1:{port}"
+    Ts = 1.0 / args.rate
+    lockstep = args.clock == "lockstep"
+    # Lockstep runs as fast as it can: a long scenario, stopped after --duration wall seconds.
+    overrides = ["--set", f"controller.Ts={Ts!r}", "--set", f"duration={1e6 if lockstep else args.duration + 5}"]
+    scenario = [args.scenario, *overrides]
+    common = ["--bench", "benchloop", "--connect", endpoint, "-q"]
+
+    def cli(*words: str) -> list[str]:
+        return [sys.executable, "-m", "afcbench.cli", *words]
+
+    with tempfile.TemporaryDirectory() as tmp:
+        emulator_json = Path(tmp) / "emulator.json"
+        controller_json = Path(tmp) / "controller.json"
+        processes = [subprocess.Popen(cli("-q", "router", "--listen", endpoint))]
+        try:
+            wait_for_tcp(endpoint, timeout_s=10.0)
+            processes.append(subprocess.Popen(cli("-q", "controller", *scenario, *common[:4], "--stats-json", str(controller_json))))
+            time.sleep(0.5)
+            emulator = subprocess.Popen(cli("-q", "emulator", *scenario, *common[:4], "--clock", args.clock,
+                                            "--duration", str(args.duration), "--stats-json", str(emulator_json)))
+            processes.append(emulator)
+            emulator.wait(args.duration + 60)
+        finally:
+            for process in reversed(processes):
+                if process.poll() is None:
+                    process.terminate()
+                    process.wait(10)
+        emulator_totals = json.loads(emulator_json.read_text())
+        controller_totals = json.loads(controller_json.read_text()) if controller_json.exists() else {}
+    return {
+        "benchmark": "loop",
+        "transport": args.transport,
+        "clock": args.clock,
+        "rate_hz_requested": None if lockstep else args.rate,
+        "duration_s": args.duration,
+        "samples": emulator_totals["samples"],
+        "achieved_rate_hz": round(emulator_totals["rate_hz"], 2),
+        "latency_p50_us": emulator_totals["latency_p50_us"],
+        "latency_p99_us": emulator_totals["latency_p99_us"],
+        "latency_p999_us": emulator_totals["latency_p999_us"],
+        "latency_max_us": emulator_totals["latency_max_us"],
+        "deadline_misses": emulator_totals["deadline_misses"],
+        "deadline_miss_ratio": emulator_totals["miss_ratio"],
+        "watchdog_faults": emulator_totals["watchdog_faults"],
+        "controller_compute_p50_us": controller_totals.get("latency_p50_us"),
+        "controller_compute_p99_us": controller_totals.get("latency_p99_us"),
+        "targets": {"400 Hz": "no miss in 60 s, p99 <= 500 us", "1 kHz": "misses <= 0.1 %, p99 <= 500 us",
+                    "lockstep": ">= 3000 steps/s"},
+    }
+
+
+def _bench_sweep(args: argparse.Namespace) -> dict[str, Any]:
+    """The batch engine of ``afcbench sweep`` against the scalar engine, in the same run."""
+    import os
+
+    import numpy as np
+
+    from afcbench.batch import make_variants, simulate_batch, sweep_sources
+
+    base = load_scenario(
+        args.scenario,
+        overrides=[("duration", args.duration), ("controller.Ts", args.Ts), *args.overrides],
+    )
+    assignments = [(("controller.P", float(f"{P:.4g}")),) for P in np.geomspace(0.5, 50.0, args.variants)]
+    scenarios = [v.scenario for v in make_variants(sweep_sources(base), assignments)]
+    load_before = os.getloadavg()[0]
+    batch = simulate_batch(scenarios, jobs=args.jobs)
+    scalar = simulate_run(scenarios[0])
+    first = batch.metrics[0]
+    return {
+        "benchmark": "sweep",
+        "scenario": base.name,
+        "variants": len(scenarios),
+        "simulated_s": base.duration,
+        "Ts": base.controller.Ts,
+        "samples_per_run": scalar.samples,
+        "run_steps": batch.run_steps,
+        "jobs": args.jobs,
+        "vectors": batch.vectors,
+        "batch_wall_s": round(batch.wall_time_s, 3),
+        "batch_run_steps_per_s": round(batch.run_steps_per_s),
+        "scalar_steps_per_s": round(scalar.steps_per_s),
+        "ratio": round(batch.run_steps_per_s / scalar.steps_per_s, 2),
+        "first_variant_iae_batch": first.iae,
+        "first_variant_iae_scalar": scalar.iae,
+        "load_average_1min": round(load_before, 2),
+        "target_run_steps_per_s": 3_000_000,
+        "target_ratio": 10,
+    }
+
+
 def register(subparsers: Any) -> None:
     parser = subparsers.add_parser("bench", help="performance benchmarks (print JSON)")
     benches = parser.add_subparsers(dest="bench", metavar="BENCH", required=True)
@@ -79,6 +182,21 @@ def register(subparsers: Any) -> None:
     sim.add_argument("--set", dest="overrides", action="append", default=[], type=_override, metavar="KEY=VALUE")
     sim.set_defaults(func=_run, bench_func=_bench_sim)
     _BENCHES["sim"] = sim
+    sweep = benches.add_parser("sweep", help="batch-engine run-steps per second (afcbench sweep) vs the scalar engine")
+    sweep.add_argument("--scenario", default="paper-fig6", help="scenario (default paper-fig6, its base)")
+    sweep.add_argument("--variants", type=int, default=1000, help="runs in the batch, P spread over 0.5..50 (default 1000)")
+    sweep.add_argument("--duration", type=float, default=10.0, help="simulated seconds per run (default 10)")
+    sweep.add_argument("--Ts", type=float, default=1e-4, help="sample period (default 1e-4)")
+    sweep.add_argument("--jobs", type=int, default=1, help="worker processes (default 1)")
+    sweep.add_argument("--set", dest="overrides", action="append", default=[], type=_override, metavar="KEY=VALUE")
+    sweep.set_defaults(func=_run, bench_func=_bench_sweep)
+    loop = benches.add_parser("loop", help="the live bench's sensor-to-actuator latency and deadline misses")
+    loop.add_argument("--rate", type=float, default=400.0, metavar="HZ", help="sample rate (default 400, the paper's)")
+    loop.add_argument("--duration", type=float, default=10.0, metavar="S", help="wall seconds measured (default 10)")
+    loop.add_argument("--clock", choices=["wall", "lockstep"], default="wall")
+    loop.add_argument("--transport", choices=["zenoh"], default="zenoh")
+    loop.add_argument("--scenario", default="servo-bench", help="scenario run by the bench (default servo-bench)")
+    loop.set_defaults(func=_run, bench_func=_bench_loop)
 
 
 def _override(text: str) -> tuple[str, Any]:

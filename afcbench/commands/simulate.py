@@ -11,22 +11,12 @@ from pathlib import Path
 from typing import Any
 
 from afcbench import __version__
+from afcbench.cli_args import add_scenario_arguments
 from afcbench.progress import ProgressBar
 from afcbench.scenario import Scenario, load_scenario
 from afcbench.simulate import simulate
 
-__all__ = ["register", "run", "recording_metadata"]
-
-
-def add_scenario_arguments(parser: argparse.ArgumentParser, *, optional: bool = False) -> None:
-    """``SCENARIO`` and ``--set key=value`` (shared by every command that takes a scenario)."""
-    if optional:
-        parser.add_argument("scenario", nargs="?", default=None, metavar="SCENARIO",
-                            help="a scenario file or a built-in name")
-    else:
-        parser.add_argument("scenario", metavar="SCENARIO", help="a scenario file or a built-in name (e.g. paper-fig6)")
-    parser.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                        help="override a scenario key by dotted path, e.g. controller.scheme=sgn (repeatable)")
+__all__ = ["add_scenario_arguments", "register", "run", "recording_metadata"]
 
 
 def recording_metadata(scenario: Scenario, *, mode: str) -> dict[str, dict[str, str]]:

@@ -1,0 +1,235 @@
+"""``afcbench up``: the whole bench on one machine, each part its own OS process.
+
+Starts a router (loopback only by default), the controller, the emulator and, unless
+``--headless``, the dashboard (and the recorder with ``--record``); prints where
+everything is; stops everything cleanly on Ctrl-C, SIGTERM or ``--duration``; and exits
+non-zero, naming the process, if one of them dies. With a scenario named on the command
+line the bench ends when the scenario's duration of plant time has run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import os
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+from afcbench.cli_args import add_scenario_arguments, scenario_from_args
+from afcbench.errors import AfcbenchError
+from afcbench.keys import DEFAULT_BENCH, validate_bench_id
+from afcbench.node import stop_on_signals
+from afcbench.zenoh_config import DEFAULT_ROUTER_ENDPOINT, validate_endpoint
+
+__all__ = ["register", "run", "Bench", "Child"]
+
+_log = logging.getLogger(__name__)
+
+_STOP_TIMEOUT_S = 5.0
+
+
+class LaunchError(AfcbenchError, RuntimeError):
+    """A process of the bench could not start, or died."""
+
+
+@dataclass
+class Child:
+    name: str
+    argv: list[str]
+    detail: str = ""
+    process: subprocess.Popen[bytes] | None = field(default=None, repr=False)
+
+    def start(self, *, env: dict[str, str]) -> None:
+        self.process = subprocess.Popen(self.argv, env=env, start_new_session=True)
+
+    @property
+    def pid(self) -> int:
+        return self.process.pid if self.process is not None else -1
+
+    def poll(self) -> int | None:
+        return self.process.poll() if self.process is not None else None
+
+    def stop(self) -> int | None:
+        """SIGTERM, then SIGKILL after a timeout; returns the exit code."""
+        process = self.process
+        if process is None or process.poll() is not None:
+            return None if process is None else process.returncode
+        process.send_signal(signal.SIGTERM)
+        try:
+            return process.wait(_STOP_TIMEOUT_S)
+        except subprocess.TimeoutExpired:
+            _log.warning("%s (pid %d) did not stop in %.0f s: killing it", self.name, process.pid, _STOP_TIMEOUT_S)
+            process.kill()
+            return process.wait()
+
+
+def _cli(*args: str) -> list[str]:
+    return [sys.executable, "-m", "afcbench.cli", *args]
+
+
+def _tcp_address(endpoint: str) -> tuple[str, int]:
+    body = endpoint.split("/", 1)[1]
+    host, _, port = body.rpartition(":")
+    return host.strip("[]"), int(port)
+
+
+def wait_for_tcp(endpoint: str, *, timeout_s: float, process: Child | None = None) -> None:
+    """Return once something accepts TCP connections on ``endpoint``."""
+    host, port = _tcp_address(endpoint)
+    deadline = time.monotonic() + timeout_s
+    while time.monotonic() < deadline:
+        if process is not None and process.poll() is not None:
+            raise LaunchError(f"{process.name} exited with code {process.poll()} before listening on {endpoint}")
+        try:
+            with socket.create_connection((host, port), timeout=0.2):
+                return
+        except OSError:
+            time.sleep(0.05)
+    raise LaunchError(f"nothing listens on {endpoint} after {timeout_s:.0f} s")
+
+
+def _available_commands() -> set[str]:
+    from afcbench.cli import build_parser
+
+    parser = build_parser()
+    for action in parser._actions:  # noqa: SLF001 - argparse offers no public accessor
+        if isinstance(action, argparse._SubParsersAction):  # noqa: SLF001
+            return set(action.choices)
+    return set()
+
+
+class Bench:
+    """The processes of one bench, started in order and stopped in reverse."""
+
+    def __init__(self, args: argparse.Namespace) -> None:
+        self.args = args
+        self.children: list[Child] = []
+        self.endpoint = args.connect or args.listen
+        self.embedded_router = args.connect is None
+
+    def plan(self) -> list[Child]:
+        a = self.args
+        scenario_args: list[str] = [a.scenario] if a.scenario else []
+        for override in a.overrides:
+            scenario_args += ["--set", override]
+        if a.run:
+            scenario_args += ["--run", a.run]
+        common = ["--bench", a.bench, "--connect", self.endpoint]
+        children = []
+        if self.embedded_router:
+            children.append(Child("router", _cli("router", "--listen", self.endpoint, "--bench", a.bench), self.endpoint))
+        available = _available_commands()
+        if a.record:
+            if "record" not in available:
+                raise LaunchError("--record: the recorder (afcbench record) is not available in this version")
+            children.append(Child("recorder", _cli("record", *scenario_args, "--out", str(a.record), *common), str(a.record)))
+        controller = ["controller", *scenario_args, *common, "--telemetry-every", str(a.telemetry_every)]
+        children.append(Child("controller", _cli(*controller)))
+        emulator = ["emulator", *scenario_args, *common, "--clock", a.clock]
+        if a.watchdog is not None:
+            emulator += ["--watchdog", str(a.watchdog)]
+        children.append(Child("emulator", _cli(*emulator), f"clock {a.clock}"))
+        if not a.headless:
+            dashboard = ["dashboard", "--bench", a.bench, "--connect", self.endpoint, "--port", str(a.port),
+                         "--host", a.host]
+            if a.scenario:
+                dashboard += ["--scenario", a.scenario]
+            children.append(Child("dashboard", _cli(*dashboard), f"http://{a.host}:{a.port}"))
+        return children
+
+    def start(self) -> None:
+        env = dict(os.environ)
+        if not self.embedded_router:
+            wait_for_tcp(self.endpoint, timeout_s=2.0)
+        for child in self.plan():
+            child.start(env=env)
+            self.children.append(child)
+            if child.name == "router":
+                wait_for_tcp(self.endpoint, timeout_s=10.0, process=child)
+
+    def first_exit(self) -> Child | None:
+        for child in self.children:
+            if child.poll() is not None:
+                return child
+        return None
+
+    def stop(self) -> None:
+        order = ["emulator", "controller", "dashboard", "recorder", "router"]
+        for name in order:
+            for child in self.children:
+                if child.name == name:
+                    child.stop()
+
+
+def register(subparsers: Any) -> None:
+    parser = subparsers.add_parser(
+        "up", help="the main job: router, emulator, controller and dashboard as separate processes",
+        description="Start a whole bench on this machine (loopback only) and stop it cleanly.",
+    )
+    add_scenario_arguments(parser, optional=True, runs=True)
+    parser.add_argument("--transport", choices=["zenoh"], default="zenoh", help="the state/command link (default zenoh)")
+    parser.add_argument("--clock", choices=["wall", "lockstep"], default="wall",
+                        help="wall: real time; lockstep: reproducible, as fast as the loop goes (default wall)")
+    parser.add_argument("--bench", default=DEFAULT_BENCH, metavar="ID", help=f"bench id (default {DEFAULT_BENCH})")
+    parser.add_argument("--duration", type=float, default=None, metavar="S", help="stop everything after S wall seconds")
+    parser.add_argument("--record", default=None, metavar="F.mcap", help="record the session to this MCAP file")
+    parser.add_argument("--headless", action="store_true", help="no dashboard")
+    parser.add_argument("--port", type=int, default=8080, help="dashboard port (default 8080)")
+    parser.add_argument("--host", default="127.0.0.1", help="dashboard address (default 127.0.0.1; no authentication!)")
+    parser.add_argument("--listen", default=DEFAULT_ROUTER_ENDPOINT, metavar="ENDPOINT",
+                        help=f"where the embedded router listens and everything connects (default {DEFAULT_ROUTER_ENDPOINT})")
+    parser.add_argument("--connect", default=None, metavar="ENDPOINT",
+                        help="use the zenoh router already running there instead of starting one")
+    parser.add_argument("--watchdog", type=float, default=None, metavar="MS", help="the emulator's watchdog (ms)")
+    parser.add_argument("--telemetry-every", type=int, default=1, metavar="N",
+                        help="controller telemetry for one sample in N (default 1)")
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    validate_bench_id(args.bench)
+    validate_endpoint(args.listen, option="--listen", listening=True)
+    if args.connect is not None:
+        validate_endpoint(args.connect, option="--connect")
+    if not (args.connect or args.listen).startswith("tcp/"):
+        raise LaunchError("afcbench up needs a tcp/HOST:PORT endpoint for its router")
+    scenario, explicit = scenario_from_args(args)  # fail here, before anything starts
+    bench = Bench(args)
+    stop = threading.Event()
+    exit_code = 0
+    with stop_on_signals(stop):
+        try:
+            bench.start()
+            what = f"{scenario.duration:g} s of plant time" if explicit else "repeating until stopped"
+            print(f"afcbench up: bench {args.bench}, scenario {scenario.name} ({what}), clock {args.clock}", flush=True)
+            for child in bench.children:
+                print(f"  {child.name:<11} pid {child.pid:<8} {child.detail}", flush=True)
+            print("  Ctrl-C stops everything." if args.duration is None else f"  stopping after {args.duration:g} s.", flush=True)
+            deadline = None if args.duration is None else time.monotonic() + args.duration
+            while not stop.is_set():
+                if deadline is not None and time.monotonic() >= deadline:
+                    break
+                child = bench.first_exit()
+                if child is not None:
+                    code = child.poll()
+                    if child.name == "emulator" and code == 0 and explicit:
+                        print(f"afcbench up: the scenario's {scenario.duration:g} s have run", flush=True)
+                    else:
+                        print(f"afcbench up: error: {child.name} (pid {child.pid}) exited with code {code}",
+                              file=sys.stderr, flush=True)
+                        exit_code = 1
+                    break
+                stop.wait(0.1)
+        except LaunchError as err:
+            print(f"afcbench up: error: {err}", file=sys.stderr, flush=True)
+            exit_code = 1
+        finally:
+            bench.stop()
+    print("afcbench up: stopped", flush=True)
+    return exit_code

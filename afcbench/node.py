@@ -1,0 +1,116 @@
+"""What every bench process does the same way: a Zenoh session, a liveliness token,
+publishers on its bench's keys, and a stop event set by SIGINT / SIGTERM.
+
+A process (emulator, controller, dashboard, recorder) opens one :class:`BenchNode`
+and shares its session for all its keys.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import logging
+import signal
+import threading
+from collections.abc import Iterator
+from types import FrameType, TracebackType
+from typing import Self
+
+import msgspec
+import zenoh
+
+from afcbench import messages
+from afcbench.errors import TransportError
+from afcbench.keys import DEFAULT_BENCH, Key, key_expr, validate_bench_id
+from afcbench.zenoh_config import Mode, add_cli_arguments, config_from_args, open_session
+
+__all__ = ["BenchNode", "add_node_arguments", "stop_on_signals"]
+
+_log = logging.getLogger(__name__)
+
+
+def add_node_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--bench`` and the zenoh options (shared by every bench process)."""
+    parser.add_argument("--bench", default=DEFAULT_BENCH, type=_bench_id, metavar="ID",
+                        help=f"bench id: keys live under afc/ID/ (default {DEFAULT_BENCH})")
+    add_cli_arguments(parser)
+
+
+def _bench_id(text: str) -> str:
+    try:
+        return validate_bench_id(text)
+    except ValueError as err:
+        raise argparse.ArgumentTypeError(str(err)) from err
+
+
+@contextlib.contextmanager
+def stop_on_signals(stop: threading.Event) -> Iterator[threading.Event]:
+    """Set ``stop`` on SIGINT or SIGTERM inside the block (main thread only)."""
+
+    def handler(signum: int, _frame: FrameType | None) -> None:
+        _log.info("signal %d: stopping", signum)
+        stop.set()
+
+    previous = {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield stop
+    finally:
+        for sig, old in previous.items():
+            signal.signal(sig, old)
+
+
+class BenchNode:
+    """One process's presence on a bench: session, ``alive/<role>`` token, publishers."""
+
+    def __init__(self, *, role: str, bench: str, config: zenoh.Config) -> None:
+        from afcbench.link.zenoh import declare_alive
+
+        self.role = role
+        self.bench = validate_bench_id(bench)
+        self.session = open_session(config)
+        self._publishers: dict[Key, zenoh.Publisher] = {}
+        try:
+            self._token = declare_alive(self.session, self.bench, role)
+        except Exception:
+            self.session.close()
+            raise
+
+    @classmethod
+    def from_args(cls, args: argparse.Namespace, *, role: str) -> BenchNode:
+        return cls(role=role, bench=args.bench, config=config_from_args(args, Mode.CLIENT))
+
+    def publisher(self, key: Key) -> zenoh.Publisher:
+        publisher = self._publishers.get(key)
+        if publisher is None:
+            publisher = self._publishers[key] = self.session.declare_publisher(
+                key_expr(self.bench, key),
+                encoding=zenoh.Encoding.APPLICATION_JSON,
+                express=True,
+                congestion_control=zenoh.CongestionControl.DROP,
+            )
+        return publisher
+
+    def put(self, message: msgspec.Struct) -> None:
+        """Publish ``message`` on its key of this bench (never blocks on the network)."""
+        key: Key = type(message)._key  # type: ignore[attr-defined]
+        try:
+            self.publisher(key).put(messages.encode(message))
+        except zenoh.ZError as err:
+            raise TransportError(f"cannot publish {key.value}: {err}") from err
+
+    def close(self) -> None:
+        for publisher in self._publishers.values():
+            with contextlib.suppress(zenoh.ZError):
+                publisher.undeclare()
+        self._publishers.clear()
+        with contextlib.suppress(zenoh.ZError):
+            self._token.undeclare()
+        self.session.close()
+
+    def __enter__(self) -> Self:
+        return self
+
+    def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None) -> None:
+        self.close()
+
+

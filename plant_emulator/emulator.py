@@ -1,0 +1,260 @@
+"""The real-time plant emulator: the scenario's plant behind a link, like a drive on a bus.
+
+Two clocks (SPEC §3):
+
+- ``wall``: the physics follows the wall clock exactly between events. A state sample is
+  published every Ts (absolute deadlines, no drift); a command is applied at the instant
+  it arrives; a friction put at the instant it arrives. Plant time is wall time since
+  start, so a late command really arrives late for the plant.
+- ``lockstep``: the plant advances exactly one Ts per command, as fast as the loop goes;
+  the sample sequence is the offline simulator's, sample for sample.
+
+Watchdog: armed by the first valid command; then with no valid command for ``watchdog_s`` the emulator applies u = 0, sets its
+fault flag (``bench/stats``: ``fault``, ``watchdog_faults``) and resumes when commands
+return, as a drive does on a lost fieldbus. The loop owns the plant; links and puts only
+hand it validated messages.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass
+from enum import Enum
+
+from afcbench.bench_stats import RunTotals, StatsWindow
+from afcbench.link.base import PlantLink
+from afcbench.messages import BenchStats, FrictionPut, PlantCommand
+from afcbench.rt import NS_PER_S, Clock, WallClock, gc_frozen
+from afcbench.scenario import Scenario
+from plant_emulator.emulated import EmulatedPlant
+
+__all__ = ["ClockMode", "Emulator", "EmulatorOptions", "default_watchdog_s"]
+
+_log = logging.getLogger(__name__)
+
+_RING = 1024  # publish times kept for latency, by seq modulo this
+_SPIN_NS = 200_000  # wake this early before a sample deadline, then spin
+
+
+class ClockMode(str, Enum):
+    WALL = "wall"
+    LOCKSTEP = "lockstep"
+
+
+def default_watchdog_s(Ts: float) -> float:
+    """20 ms, or 5 Ts if that is longer."""
+    return max(0.020, 5.0 * Ts)
+
+
+@dataclass(frozen=True, kw_only=True)
+class EmulatorOptions:
+    clock: ClockMode = ClockMode.WALL
+    watchdog_s: float | None = None
+    """None: :func:`default_watchdog_s`"""
+    run_until: float | None = None
+    """plant seconds to run; None: until stopped"""
+    stats_period_s: float = 1.0
+
+
+class Emulator:
+    """Runs one scenario's plant against a :class:`PlantLink` until stopped or done."""
+
+    def __init__(
+        self,
+        scenario: Scenario,
+        *,
+        link: PlantLink,
+        friction_puts: Callable[[], list[FrictionPut]],
+        publish_stats: Callable[[BenchStats], None],
+        rejected_elsewhere: Callable[[], int] = lambda: 0,
+        options: EmulatorOptions = EmulatorOptions(),
+        clock: Clock | None = None,
+    ) -> None:
+        self.scenario = scenario
+        self.emulated = EmulatedPlant(scenario)
+        self.link = link
+        self._friction_puts = friction_puts
+        self._publish_stats = publish_stats
+        self._rejected_elsewhere = rejected_elsewhere
+        self.options = options
+        self.clock = clock or WallClock()
+        self.Ts = scenario.controller.Ts
+        self.Ts_ns = int(round(self.Ts * NS_PER_S))
+        self.watchdog_ns = int(round((options.watchdog_s or default_watchdog_s(self.Ts)) * NS_PER_S))
+        self.seq = 0
+        self.u = 0.0
+        self.fault = False
+        self.watchdog_faults = 0
+        self.stale_commands = 0
+        self._published_ns = [0] * _RING
+        self._last_command_ns = 0
+        self._armed = False
+        self.totals: RunTotals | None = None
+
+    # -- shared parts ------------------------------------------------------------------
+
+    def _rejected(self) -> int:
+        # Stale commands (duplicates, answers to samples long gone) are dropped but are not
+        # malformed: they are counted apart, in ``stale_commands``.
+        return self.link.counters().rejected_total + self._rejected_elsewhere()
+
+    def _publish_state(self, now_ns: int) -> None:
+        self.link.publish_state(self.emulated.state(self.seq))
+        self._published_ns[self.seq % _RING] = now_ns
+
+    def _apply_friction_puts(self) -> bool:
+        puts = self._friction_puts()
+        for put in puts:
+            self.emulated.set_friction_level(put.friction_level)
+            _log.info("friction level %.4g from t = %.4f s", put.friction_level, self.emulated.plant.t)
+        return bool(puts)
+
+    def _stats_tick(self, stats: StatsWindow, now_ns: int) -> None:
+        if stats.due(now_ns):
+            self._publish_stats(
+                stats.publish(now_ns, rejected=self._rejected(), watchdog_faults=self.watchdog_faults, fault=self.fault)
+            )
+            self._gc.collect(0)  # right after a sample went out, while the controller computes
+
+    def _trip(self, reason: str) -> None:
+        if not self.fault:
+            self.fault = True
+            self.watchdog_faults += 1
+            _log.warning("watchdog: %s; applying u = 0 until commands return", reason)
+
+    def _resume(self) -> None:
+        if self.fault:
+            self.fault = False
+            _log.warning("watchdog: commands are back; fault cleared")
+
+    def _last_seq(self) -> int | None:
+        until = self.options.run_until
+        return None if until is None else int(round(until / self.Ts))
+
+    def run(self, stop: threading.Event) -> RunTotals:
+        """Run until ``stop`` is set or the scenario's time is up; return the run's totals."""
+        start = self.clock.now_ns()
+        stats = StatsWindow(role="emulator", start_ns=start, period_s=self.options.stats_period_s)
+        with gc_frozen() as gc_control:
+            self._gc = gc_control
+            if self.options.clock is ClockMode.LOCKSTEP:
+                self._run_lockstep(stop, stats)
+            else:
+                self._run_wall(stop, stats, start)
+        now = self.clock.now_ns()
+        self.totals = stats.totals(now, rejected=self._rejected(), watchdog_faults=self.watchdog_faults)
+        self._publish_stats(
+            stats.publish(now, rejected=self._rejected(), watchdog_faults=self.watchdog_faults, fault=self.fault)
+        )
+        return self.totals
+
+    # -- wall clock --------------------------------------------------------------------
+
+    def _run_wall(self, stop: threading.Event, stats: StatsWindow, t0: int) -> None:
+        clock, link, emulated = self.clock, self.link, self.emulated
+        Ts_ns = self.Ts_ns
+        last_seq = self._last_seq()
+        emulated.sample()
+        self._publish_state(t0)
+        stats.sample()
+        answered = -1  # seq of the last sample answered before the next one was due
+        self._last_command_ns = t0
+        pending: tuple[PlantCommand, int] | None = None
+        next_due = t0 + Ts_ns
+        while not stop.is_set():
+            now = clock.now_ns()
+            if now >= next_due - _SPIN_NS:
+                # A sample is due: the plant moves on to its instant, then is measured.
+                clock.sleep_until_ns(next_due)
+                now = clock.now_ns()
+                seq = (now - t0) // Ts_ns
+                if seq > self.seq + 1:  # the loop stalled: samples never taken
+                    stats.miss(seq - self.seq - 1)
+                if answered != self.seq:
+                    stats.miss()
+                self._watchdog(now, t0)
+                emulated.apply(self.u, until=seq * self.Ts)
+                self._apply_friction_puts()
+                self.seq = seq
+                emulated.sample()
+                self._publish_state(now)
+                stats.sample()
+                next_due = t0 + (seq + 1) * Ts_ns
+                if pending is not None:
+                    self._apply_command(pending[0], pending[1], t0=t0)
+                    pending = None
+                if last_seq is not None and seq >= last_seq:
+                    return
+                self._stats_tick(stats, now)
+                continue
+            command = link.poll_command((next_due - _SPIN_NS - now) / NS_PER_S)
+            if command is None:
+                continue
+            now = clock.now_ns()
+            if command.seq > self.seq or command.seq <= self.seq - _RING:
+                self.stale_commands += 1  # answers a sample never (or too long ago) published
+                continue
+            stats.latency(now - self._published_ns[command.seq % _RING])
+            if now >= next_due:  # the next sample is due first; the command lands after it
+                pending = (command, now)
+                continue
+            if command.seq == self.seq:
+                answered = self.seq
+            self._apply_command(command, now, t0=t0)
+
+    def _watchdog(self, now_ns: int, t0: int) -> None:
+        # Armed by the first valid command, as a drive's: a bench starting up is no fault.
+        if self._armed and not self.fault and now_ns - self._last_command_ns > self.watchdog_ns:
+            tripped_at = (self._last_command_ns + self.watchdog_ns - t0) / NS_PER_S
+            self.emulated.apply(self.u, until=max(self.emulated.plant.t, tripped_at))
+            self.u = 0.0
+            self._trip(f"no valid command for {(now_ns - self._last_command_ns) / 1e6:.1f} ms")
+
+    def _apply_command(self, command: PlantCommand, arrived_ns: int, *, t0: int) -> None:
+        """The command takes effect at the plant instant it arrived."""
+        emulated = self.emulated
+        emulated.apply(self.u, until=max(emulated.plant.t, (arrived_ns - t0) / NS_PER_S))
+        self.u = command.u
+        self._last_command_ns = arrived_ns
+        self._armed = True
+        self._resume()
+        self._apply_friction_puts()
+
+    # -- lockstep ----------------------------------------------------------------------
+
+    def _run_lockstep(self, stop: threading.Event, stats: StatsWindow) -> None:
+        clock, link, emulated = self.clock, self.link, self.emulated
+        last_seq = self._last_seq()
+        emulated.sample()
+        now = clock.now_ns()
+        self._publish_state(now)
+        last_command_ns = now
+        waited_first = True  # no fault while the first command has yet to come
+        while not stop.is_set():
+            command = link.poll_command(min(self.watchdog_ns, 50_000_000) / NS_PER_S)
+            now = clock.now_ns()
+            if command is None:
+                if not waited_first and now - last_command_ns > self.watchdog_ns:
+                    self._trip(f"no command for sample {self.seq} in {(now - last_command_ns) / 1e6:.0f} ms")
+                self._publish_state(now)  # again: a (re)started controller picks up here
+                self._stats_tick(stats, now)
+                continue
+            if command.seq != self.seq:
+                self.stale_commands += 1
+                continue
+            waited_first = False
+            stats.latency(now - self._published_ns[command.seq % _RING])
+            stats.sample()
+            last_command_ns = now
+            self._resume()
+            if last_seq is not None and self.seq >= last_seq:
+                return
+            self._apply_friction_puts()
+            emulated.apply(command.u, until=(self.seq + 1) * self.Ts)
+            self.u = command.u
+            self.seq += 1
+            emulated.sample()
+            self._publish_state(now)
+            self._stats_tick(stats, now)

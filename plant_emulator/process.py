@@ -1,0 +1,99 @@
+"""``afcbench emulator``: the plant emulator as a bench process over Zenoh."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import threading
+from pathlib import Path
+from typing import Any
+
+from afcbench.cli_args import add_scenario_arguments, scenario_from_args
+from afcbench.keys import Key
+from afcbench.link.zenoh import SupervisoryChannel, ZenohPlantLink
+from afcbench.messages import FrictionPut
+from afcbench.node import BenchNode, add_node_arguments, stop_on_signals
+from afcbench.rt import try_realtime
+from plant_emulator.emulator import ClockMode, Emulator, EmulatorOptions, default_watchdog_s
+
+__all__ = ["register", "run", "add_realtime_arguments"]
+
+_log = logging.getLogger(__name__)
+
+ROLE = "emulator"
+
+
+def add_realtime_arguments(parser: argparse.ArgumentParser) -> None:
+    group = parser.add_argument_group("real-time (best effort, never required)")
+    group.add_argument("--cpu", type=int, default=None, help="pin the loop to this CPU")
+    group.add_argument("--fifo", type=int, default=None, metavar="PRIORITY",
+                       help="SCHED_FIFO priority 1-99 (needs the privilege; skipped with a warning otherwise)")
+
+
+def register(subparsers: Any) -> None:
+    parser = subparsers.add_parser(
+        "emulator", help="the real-time plant emulator (publishes plant/state every Ts)",
+        description="Run the plant of a scenario in real time (or lockstep) behind Zenoh.",
+    )
+    add_scenario_arguments(parser, optional=True, runs=True)
+    parser.add_argument("--clock", choices=[c.value for c in ClockMode], default=ClockMode.WALL.value,
+                        help="wall: real time; lockstep: one Ts per command, reproducible (default wall)")
+    parser.add_argument("--watchdog", type=float, default=None, metavar="MS",
+                        help="apply u = 0 after this many ms without a valid command (default 20, or 5 Ts if longer)")
+    parser.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S wall seconds")
+    parser.add_argument("--stats-json", type=Path, default=None, metavar="FILE",
+                        help="write the whole run's timing figures to FILE at exit")
+    parser.add_argument("--transport", choices=["zenoh"], default="zenoh", help="the state/command link (default zenoh)")
+    add_realtime_arguments(parser)
+    add_node_arguments(parser)
+    parser.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    scenario, explicit = scenario_from_args(args)
+    watchdog_s = None if args.watchdog is None else args.watchdog / 1e3
+    if watchdog_s is not None and watchdog_s <= 0:
+        raise SystemExit("afcbench emulator: error: --watchdog must be > 0 ms")
+    options = EmulatorOptions(
+        clock=ClockMode(args.clock),
+        watchdog_s=watchdog_s,
+        run_until=scenario.duration if explicit else None,
+    )
+    stop = threading.Event()
+    with BenchNode.from_args(args, role=ROLE) as node, stop_on_signals(stop):
+        link = ZenohPlantLink(node.session, bench=node.bench)
+        friction = SupervisoryChannel(node.session, bench=node.bench, keys=[Key.FRICTION])
+        try:
+            emulator = Emulator(
+                scenario,
+                link=link,
+                friction_puts=lambda: [m for _, m in friction.drain() if isinstance(m, FrictionPut)],
+                publish_stats=node.put,
+                rejected_elsewhere=lambda: sum(friction.rejected.values()),
+                options=options,
+            )
+            _log.info(
+                "emulator: %s (%s), Ts = %g s, clock %s, watchdog %.0f ms, bench %s%s",
+                scenario.name, scenario.plant.model.value, scenario.controller.Ts, options.clock.value,
+                1e3 * (watchdog_s or default_watchdog_s(scenario.controller.Ts)), node.bench,
+                f", {scenario.duration:g} s of plant time" if explicit else ", until stopped",
+            )
+            try_realtime(cpu=args.cpu, fifo_priority=args.fifo)
+            if args.duration is not None:
+                timer = threading.Timer(args.duration, stop.set)
+                timer.daemon = True
+                timer.start()
+            totals = emulator.run(stop)
+        finally:
+            friction.close()
+            link.close()
+    _log.info(
+        "emulator: %d samples at %.1f Hz, latency p50 %.0f us p99 %.0f us, %d deadline misses, "
+        "%d rejected, %d watchdog faults",
+        totals.samples, totals.rate_hz, totals.latency_p50_us, totals.latency_p99_us,
+        totals.deadline_misses, totals.rejected, totals.watchdog_faults,
+    )
+    if args.stats_json is not None:
+        args.stats_json.write_text(json.dumps(totals.as_dict(), indent=2) + "\n", encoding="utf-8")
+    return 0

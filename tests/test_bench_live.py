@@ -1,0 +1,189 @@
+"""The real-time bench with real processes and real Zenoh sessions on loopback."""
+
+from __future__ import annotations
+
+import re
+import signal
+import time
+from pathlib import Path
+
+import pytest
+
+from afcbench import messages
+from afcbench.keys import Key, key_expr
+from afcbench.messages import BenchStats, FrictionPut, PlantState, Telemetry
+from afcbench.scenario import load_scenario
+from afcbench.simulate import simulate_run
+from tests.bench_helpers import Collector, Processes, client, endpoint, free_port, pid_alive, wait_for_port, wait_until
+
+
+@pytest.fixture()
+def procs(tmp_path: Path):
+    processes = Processes(tmp_path)
+    yield processes
+    processes.stop_all()
+    for proc in processes.started:
+        assert not pid_alive(proc.pid), f"{proc.name} (pid {proc.pid}) was left running"
+
+
+@pytest.fixture()
+def router(procs: Processes) -> int:
+    port = free_port()
+    procs.start("router", "router", "--listen", endpoint(port))
+    wait_for_port(port)
+    return port
+
+
+class _Sink:
+    def __init__(self) -> None:
+        self.telemetry: list[Telemetry] = []
+
+    def add(self, message, *, log_time_ns, publish_time_ns=None, run=None) -> None:
+        if isinstance(message, Telemetry):
+            self.telemetry.append(message)
+
+
+def test_lockstep_up_reproduces_the_offline_run(procs: Processes, router: int) -> None:
+    overrides = ["--set", "duration=0.3", "--run", "P = 5"]
+    scenario = load_scenario("paper-fig6", overrides=["duration=0.3"]).runs()[1]
+    offline = _Sink()
+    simulate_run(scenario, sink=offline)
+    with client(router) as session:
+        telemetry = Collector(session, "ls", Key.TELEMETRY)
+        states = Collector(session, "ls", Key.STATE)
+        up = procs.start("up", "up", "paper-fig6", *overrides, "--headless", "--clock", "lockstep",
+                         "--bench", "ls", "--connect", endpoint(router))
+        assert up.wait(120) == 0, up.output()
+        live = {m.seq: m for m in telemetry.snapshot()}
+        published = {m.seq: m for m in states.snapshot()}
+    assert len(offline.telemetry) == 3001
+    assert sorted(live) == list(range(3001)), "every sample answered once, in lockstep"
+    for expected in offline.telemetry:
+        assert live[expected.seq] == expected  # bit for bit: same code, same samples
+    assert published[3000].t == pytest.approx(0.3)
+
+
+def _run_wall(procs: Processes, router: int, bench: str, *extra: str) -> tuple[list[Telemetry], list[PlantState], list[BenchStats]]:
+    with client(router) as session:
+        telemetry = Collector(session, bench, Key.TELEMETRY)
+        states = Collector(session, bench, Key.STATE)
+        stats = Collector(session, bench, Key.STATS)
+        up = procs.start("up", "up", *extra, "--headless", "--bench", bench, "--connect", endpoint(router))
+        assert up.wait(60) == 0, up.output()
+        return telemetry.snapshot(), states.snapshot(), stats.snapshot()
+
+
+def test_wall_clock_removes_the_steady_state_error_like_offline(procs: Processes, router: int) -> None:
+    telemetry, states, stats = _run_wall(procs, router, "wall", "servo-bench", "--set", "duration=8.2")
+    scenario = load_scenario("servo-bench", overrides=["duration=8.2"])
+    offline = _Sink()
+    simulate_run(scenario, sink=offline)
+    # The hold from t = 1 to 4 s at 1.5 rad: the friction (kc = 2 V, 0.95 rad of P-action) is
+    # compensated and the hold ends inside the dead zone, live as offline.
+    live_end = [m for m in telemetry if 3.8 <= m.t <= 3.99]
+    offline_end = [m for m in offline.telemetry if 3.8 <= m.t <= 3.99]
+    assert live_end and offline_end
+    assert max(abs(m.error) for m in offline_end) <= 0.0101
+    assert max(abs(m.error) for m in live_end) <= 0.0101
+    assert live_end[-1].kc_hat == pytest.approx(offline_end[-1].kc_hat, rel=0.15)
+    # After the ramp from 4 to 8 s the estimate has converged to kc, live as offline.
+    ramp_end = [m for m in telemetry if 7.9 <= m.t <= 7.99]
+    assert ramp_end and ramp_end[-1].kc_hat == pytest.approx(2.0, rel=0.05)
+    emulator_stats = [s for s in stats if s.role == "emulator"]
+    assert emulator_stats and emulator_stats[-1].samples >= 0.9 * 8.2 / 0.0025
+    assert {s.role for s in stats} == {"emulator", "controller"}
+
+
+def test_friction_put_shows_in_the_next_state_sample(procs: Processes, router: int) -> None:
+    with client(router) as session:
+        states = Collector(session, "fr", Key.STATE)
+        up = procs.start("up", "up", "--headless", "--bench", "fr", "--connect", endpoint(router), "--duration", "20")
+        first = states.wait_for(lambda s: s.t > 0.5, timeout=20)
+        assert first.friction_level == 2.0
+        for level in (3.25, 0.0, 5.5):
+            seen = states.last().seq
+            session.put(key_expr("fr", Key.FRICTION), messages.encode(FrictionPut(friction_level=level)))
+            changed = states.wait_for(lambda s, level=level: s.friction_level == level, timeout=5)
+            assert changed.seq <= seen + 3, f"applied {changed.seq - seen} samples after the put"
+        up.signal(signal.SIGTERM)
+        assert up.wait(20) == 0
+
+
+def test_bad_input_is_rejected_counted_and_never_reaches_the_plant(procs: Processes, router: int) -> None:
+    garbage = [
+        (Key.FRICTION, b"not json"), (Key.FRICTION, b'{"friction_level": NaN}'),
+        (Key.FRICTION, b'{"friction_level": -1.0}'), (Key.FRICTION, b'{"friction_level": "high"}'),
+        (Key.FRICTION, b'{"friction_level": 1e999}'), (Key.FRICTION, b'{"level": 3}'),
+        (Key.PARAMS, b'{"scheme": "magic"}'), (Key.PARAMS, b'{"P": -5}'), (Key.PARAMS, b'{"lambda": "x"}'),
+        (Key.PARAMS, b'{"P": NaN}'), (Key.REFERENCE, b'{"points": []}'), (Key.REFERENCE, b'{"points": [[0, NaN]]}'),
+        (Key.COMMAND, b'{"t": 0, "u": NaN, "seq": 1}'), (Key.COMMAND, b'{"t": 0, "u": 1e300, "seq": 1}'),
+        (Key.COMMAND, b"\x00\xff"),
+    ]
+    with client(router) as session:
+        states = Collector(session, "bad", Key.STATE)
+        telemetry = Collector(session, "bad", Key.TELEMETRY)
+        stats = Collector(session, "bad", Key.STATS)
+        up = procs.start("up", "up", "--headless", "--bench", "bad", "--connect", endpoint(router), "--duration", "30")
+        states.wait_for(lambda s: s.t > 0.5, timeout=20)
+        for key, payload in garbage:
+            session.put(key_expr("bad", key), payload)
+        time.sleep(2.5)  # two stats periods
+        try:
+            emulator = stats.wait_for(lambda s: s.role == "emulator" and s.rejected >= 9, timeout=5)
+            controller = stats.wait_for(lambda s: s.role == "controller" and s.rejected >= 6, timeout=5)
+        except AssertionError:
+            raise AssertionError([(s.role, s.rejected) for s in stats.snapshot()]) from None
+        assert emulator.rejected == 9 and controller.rejected == 6
+        assert all(s.friction_level == 2.0 for s in states.snapshot())
+        assert all(m.scheme == "adaptive" for m in telemetry.snapshot())
+        assert up.process.poll() is None, "the bench keeps running"
+        up.signal(signal.SIGTERM)
+        assert up.wait(20) == 0
+
+
+def test_controller_restart_under_the_emulator_watchdog(procs: Processes, router: int) -> None:
+    common = ["--bench", "wd", "--connect", endpoint(router)]
+    with client(router) as session:
+        stats = Collector(session, "wd", Key.STATS)
+        telemetry = Collector(session, "wd", Key.TELEMETRY)
+        states = Collector(session, "wd", Key.STATE)
+        controller = procs.start("controller", "controller", *common)
+        procs.start("emulator", "emulator", *common)
+        telemetry.wait_for(lambda m: m.t > 1.0, timeout=20)
+        controller.signal(signal.SIGKILL)
+        controller.wait(10)
+        faulted = stats.wait_for(lambda s: s.role == "emulator" and s.fault, timeout=5)
+        assert faulted.watchdog_faults >= 1
+        held = states.last()
+        assert held.t > 1.0, "the emulator keeps running without its controller"
+        procs.start("controller-2", "controller", *common)
+        resumed = stats.wait_for(lambda s: s.role == "emulator" and not s.fault and s.samples > faulted.samples, timeout=20)
+        assert resumed.watchdog_faults >= faulted.watchdog_faults
+        after = telemetry.wait_for(lambda m: m.t > held.t + 0.5, timeout=20)
+        assert after.t > held.t  # the new controller picked up on the plant's time
+
+
+def test_up_stops_cleanly_and_names_a_dead_process(procs: Processes) -> None:
+    port = free_port()
+    up = procs.start("up", "up", "--headless", "--bench", "down", "--listen", endpoint(port))
+    wait_until(lambda: "emulator" in up.output() and "pid" in up.output(), timeout=20, what="up's process list")
+    pids = {m.group(1): int(m.group(2)) for m in re.finditer(r"^\s+(\w+)\s+pid (\d+)", up.output(), re.M)}
+    assert set(pids) == {"router", "controller", "emulator"}
+    time.sleep(1.0)
+    up.signal(signal.SIGINT)
+    assert up.wait(30) == 0
+    for name, pid in pids.items():
+        assert not pid_alive(pid), f"{name} left behind"
+
+    port = free_port()
+    up = procs.start("up-2", "up", "--headless", "--bench", "dead", "--listen", endpoint(port))
+    wait_until(lambda: "emulator" in up.output() and "pid" in up.output(), timeout=20, what="up's process list")
+    pids = {m.group(1): int(m.group(2)) for m in re.finditer(r"^\s+(\w+)\s+pid (\d+)", up.output(), re.M)}
+    time.sleep(1.0)
+    import os
+
+    os.kill(pids["controller"], signal.SIGKILL)
+    assert up.wait(30) == 1
+    assert "controller" in up.output() and "exited with code -9" in up.output()
+    for name, pid in pids.items():
+        assert not pid_alive(pid), f"{name} left behind"

@@ -1,0 +1,88 @@
+"""The emulator and controller loops in one process over the memory link (fast, no network)."""
+
+from __future__ import annotations
+
+import threading
+import time
+
+import pytest
+
+from afcbench.link import memory_pair
+from afcbench.messages import BenchStats, FrictionPut, PlantCommand, Telemetry
+from afcbench.scenario import load_scenario
+from afcbench.simulate import simulate_run
+from controller.loop import ControlLoop
+from plant_emulator.emulator import ClockMode, Emulator, EmulatorOptions
+
+
+class _Sink:
+    def __init__(self) -> None:
+        self.telemetry: list[Telemetry] = []
+
+    def add(self, message, *, log_time_ns, publish_time_ns=None, run=None) -> None:
+        if isinstance(message, Telemetry):
+            self.telemetry.append(message)
+
+
+def _start_controller(scenario, link, telemetry: list, stats: list) -> tuple[threading.Event, threading.Thread]:
+    stop = threading.Event()
+    loop = ControlLoop(scenario, link=link, puts=lambda: [], publish_telemetry=telemetry.append, publish_stats=stats.append)
+    thread = threading.Thread(target=loop.run, args=(stop,), daemon=True)
+    thread.start()
+    return stop, thread
+
+
+def test_lockstep_over_memory_link_matches_simulate_bit_for_bit() -> None:
+    scenario = load_scenario("paper-fig3", overrides=[("duration", 0.5)]).runs()[1]  # S_old
+    plant_link, controller_link, _ = memory_pair()
+    telemetry: list[Telemetry] = []
+    stats: list[BenchStats] = []
+    stop, thread = _start_controller(scenario, controller_link, telemetry, stats)
+    emulator = Emulator(scenario, link=plant_link, friction_puts=lambda: [], publish_stats=stats.append,
+                        options=EmulatorOptions(clock=ClockMode.LOCKSTEP, run_until=scenario.duration))
+    totals = emulator.run(threading.Event())
+    stop.set()
+    thread.join(5)
+    offline = _Sink()
+    simulate_run(scenario, sink=offline)
+    assert totals.samples == len(offline.telemetry) == 5001
+    assert telemetry == offline.telemetry
+    assert emulator.emulated.plant.t == pytest.approx(0.5)
+
+
+def test_wall_clock_watchdog_trips_and_resumes() -> None:
+    scenario = load_scenario("servo-bench")
+    plant_link, controller_link, _ = memory_pair()
+    stats: list[BenchStats] = []
+    puts: list[FrictionPut] = []
+    emulator = Emulator(scenario, link=plant_link, friction_puts=lambda: [puts.pop() for _ in range(len(puts))],
+                        publish_stats=stats.append, options=EmulatorOptions(watchdog_s=0.05, stats_period_s=0.2))
+    stop = threading.Event()
+    thread = threading.Thread(target=emulator.run, args=(stop,), daemon=True)
+    thread.start()
+    try:
+        # A controller that pushes hard for 0.3 s, then goes silent, then comes back.
+        def answer(duration: float, u: float) -> None:
+            end = time.monotonic() + duration
+            while time.monotonic() < end:
+                state = controller_link.poll_state(0.05)
+                if state is not None:
+                    controller_link.publish_command(PlantCommand(t=state.t, u=u, seq=state.seq))
+
+        answer(0.3, 6.0)
+        assert emulator.u == 6.0 and not emulator.fault
+        assert emulator.emulated.plant.velocity > 0.0  # it broke away: |u| > kc = 2
+        time.sleep(0.2)
+        assert emulator.fault and emulator.watchdog_faults == 1 and emulator.u == 0.0
+        puts.append(FrictionPut(friction_level=7.5))
+        answer(0.2, 1.0)
+        assert not emulator.fault and emulator.watchdog_faults == 1
+        assert emulator.emulated.plant.friction_level == 7.5
+        # A command for a sample never published is dropped, not applied.
+        controller_link.publish_command(PlantCommand(t=0.0, u=99.0, seq=emulator.seq + 1000))
+        time.sleep(0.05)
+        assert emulator.u in (0.0, 1.0) and emulator.stale_commands >= 1  # (the watchdog may trip again)
+    finally:
+        stop.set()
+        thread.join(5)
+    assert any(s.fault for s in stats) and stats[-1].watchdog_faults >= 1
