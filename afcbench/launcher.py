@@ -24,6 +24,7 @@ from typing import Any
 from afcbench.cli_args import add_scenario_arguments, scenario_from_args
 from afcbench.errors import AfcbenchError
 from afcbench.keys import DEFAULT_BENCH, validate_bench_id
+from afcbench.link.factory import add_link_arguments, link_arguments
 from afcbench.node import stop_on_signals
 from afcbench.zenoh_config import DEFAULT_ROUTER_ENDPOINT, validate_endpoint
 
@@ -69,8 +70,8 @@ class Child:
             return process.wait()
 
 
-def _cli(*args: str) -> list[str]:
-    return [sys.executable, "-m", "afcbench.cli", *args]
+def _cli(*args: str, quiet: bool = False) -> list[str]:
+    return [sys.executable, "-m", "afcbench.cli", *(["-q"] if quiet else []), *args]
 
 
 def _tcp_address(endpoint: str) -> tuple[str, int]:
@@ -129,9 +130,9 @@ class Bench:
             if "record" not in available:
                 raise LaunchError("--record: the recorder (afcbench record) is not available in this version")
             children.append(Child("recorder", _cli("record", *scenario_args, "--out", str(a.record), *common), str(a.record)))
-        controller = ["controller", *scenario_args, *common, "--telemetry-every", str(a.telemetry_every)]
+        controller = ["controller", *scenario_args, *common, *link_arguments(a), "--telemetry-every", str(a.telemetry_every)]
         children.append(Child("controller", _cli(*controller)))
-        emulator = ["emulator", *scenario_args, *common, "--clock", a.clock]
+        emulator = ["emulator", *scenario_args, *common, *link_arguments(a), "--clock", a.clock]
         if a.watchdog is not None:
             emulator += ["--watchdog", str(a.watchdog)]
         children.append(Child("emulator", _cli(*emulator), f"clock {a.clock}"))
@@ -141,6 +142,9 @@ class Bench:
             if a.scenario:
                 dashboard += ["--scenario", a.scenario]
             children.append(Child("dashboard", _cli(*dashboard), f"http://{a.host}:{a.port}"))
+        if getattr(a, "quiet", False):
+            for child in children:
+                child.argv.insert(3, "-q")
         return children
 
     def start(self) -> None:
@@ -173,7 +177,7 @@ def register(subparsers: Any) -> None:
         description="Start a whole bench on this machine (loopback only) and stop it cleanly.",
     )
     add_scenario_arguments(parser, optional=True, runs=True)
-    parser.add_argument("--transport", choices=["zenoh"], default="zenoh", help="the state/command link (default zenoh)")
+    add_link_arguments(parser)
     parser.add_argument("--clock", choices=["wall", "lockstep"], default="wall",
                         help="wall: real time; lockstep: reproducible, as fast as the loop goes (default wall)")
     parser.add_argument("--bench", default=DEFAULT_BENCH, metavar="ID", help=f"bench id (default {DEFAULT_BENCH})")

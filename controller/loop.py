@@ -2,7 +2,8 @@
 
 It sees only what a controller on real hardware sees: sampled states arriving over the
 network (the newest wins), and it answers each with a command echoing the state's seq.
-Parameter and reference puts are applied at the next sample. Restarting it mid-run works:
+Parameter and reference puts are applied at the next sample. With ``reactive`` it answers from the link's receiving thread (a Zenoh callback),
+saving a thread hand-off per sample. Restarting it mid-run works:
 the compensator starts afresh on the plant time of the first state it receives.
 """
 
@@ -15,7 +16,7 @@ from typing import Union
 
 from afcbench.bench_stats import RunTotals, StatsWindow
 from afcbench.link.base import ControllerLink
-from afcbench.messages import BenchStats, ParamsPut, PlantCommand, ReferencePut, Telemetry
+from afcbench.messages import BenchStats, ParamsPut, PlantCommand, PlantState, ReferencePut, Telemetry
 from afcbench.reference import Reference
 from afcbench.rt import NS_PER_S, Clock, WallClock, gc_frozen
 from afcbench.scenario import Scenario
@@ -43,6 +44,7 @@ class ControlLoop:
         telemetry_every: int = 1,
         stats_period_s: float = 1.0,
         idle_warning_s: float = 2.0,
+        reactive: bool = False,
         clock: Clock | None = None,
     ) -> None:
         if telemetry_every < 1:
@@ -56,9 +58,12 @@ class ControlLoop:
         self._rejected_elsewhere = rejected_elsewhere
         self._telemetry_every = telemetry_every
         self._stats_period_s = stats_period_s
-        self._idle_warning_s = idle_warning_s
+        self._idle_ns = int(idle_warning_s * NS_PER_S)
+        self._idle_reported = False
+        self._reactive = reactive
         self.clock = clock or WallClock()
         self.last_seq: int | None = None
+        self.last_state_ns = 0
         self.totals: RunTotals | None = None
 
     def _rejected(self) -> int:
@@ -74,41 +79,67 @@ class ControlLoop:
                 self.compensator.set_reference(Reference(put.points, start=t))
                 _log.info("new reference from t = %.4f s (%d points)", t, len(put.points))
 
+    def _answer(self, state: PlantState, received_ns: int, stats: StatsWindow) -> None:
+        """One sample: puts, Algorithm 1, the command, then telemetry."""
+        compensator = self.compensator
+        self._apply_puts(state.t)
+        u = compensator.step(state.t, state.position, state.velocity)
+        self.link.publish_command(PlantCommand(t=state.t, u=u, seq=state.seq))
+        stats.latency(self.clock.now_ns() - received_ns)
+        stats.sample()
+        if self.last_seq is not None and state.seq > self.last_seq + 1:
+            stats.miss(state.seq - self.last_seq - 1)  # states that were never answered
+        self.last_seq = state.seq
+        self.last_state_ns = received_ns
+        if state.seq % self._telemetry_every == 0:
+            self._publish_telemetry(compensator.telemetry(state.seq))
+
+    def _idle(self, now: int, stats: StatsWindow) -> None:
+        """Between states: warn once per outage, publish stats when due."""
+        silent = now - self.last_state_ns
+        if not self._idle_reported and silent > self._idle_ns:
+            _log.warning("no plant/state for %.1f s: is the emulator running?", silent / 1e9)
+            self._idle_reported = True
+        elif self._idle_reported and silent < self._idle_ns:
+            _log.warning("plant/state is back (seq %s)", self.last_seq)
+            self._idle_reported = False
+        if stats.due(now):
+            self._publish_stats(stats.publish(now, rejected=self._rejected()))
+            self._gc.collect(0)
+
     def run(self, stop: threading.Event) -> RunTotals:
-        clock, link, compensator = self.clock, self.link, self.compensator
+        """Answer states until ``stop`` is set; return the run's totals."""
+        clock = self.clock
         stats = StatsWindow(role="controller", start_ns=clock.now_ns(), period_s=self._stats_period_s)
-        idle_ns = int(self._idle_warning_s * NS_PER_S)
-        last_state_ns = clock.now_ns()
-        idle_reported = False
-        every = self._telemetry_every
+        self.last_state_ns = clock.now_ns()
         with gc_frozen() as gc_control:
-            while not stop.is_set():
-                state = link.poll_state(0.1)
-                now = clock.now_ns()
-                if state is None:
-                    if not idle_reported and now - last_state_ns > idle_ns:
-                        _log.warning("no plant/state for %.1f s: is the emulator running?", (now - last_state_ns) / 1e9)
-                        idle_reported = True
-                    if stats.due(now):
-                        self._publish_stats(stats.publish(now, rejected=self._rejected()))
-                    continue
-                if idle_reported:
-                    _log.warning("plant/state is back (seq %d)", state.seq)
-                    idle_reported = False
-                last_state_ns = now
-                self._apply_puts(state.t)
-                u = compensator.step(state.t, state.position, state.velocity)
-                link.publish_command(PlantCommand(t=state.t, u=u, seq=state.seq))
-                stats.latency(clock.now_ns() - now)
-                stats.sample()
-                if self.last_seq is not None and state.seq > self.last_seq + 1:
-                    stats.miss(state.seq - self.last_seq - 1)  # states that were never answered
-                self.last_seq = state.seq
-                if state.seq % every == 0:
-                    self._publish_telemetry(compensator.telemetry(state.seq))
-                if stats.due(now):
-                    self._publish_stats(stats.publish(now, rejected=self._rejected()))
-                    gc_control.collect(0)
+            self._gc = gc_control
+            if self._reactive:
+                self._run_reactive(stop, stats)
+            else:
+                while not stop.is_set():
+                    state = self.link.poll_state(0.1)
+                    now = clock.now_ns()
+                    if state is not None:
+                        self._answer(state, now, stats)
+                    self._idle(now, stats)
         now = clock.now_ns()
         self.totals = stats.totals(now, rejected=self._rejected())
         return self.totals
+
+    def _run_reactive(self, stop: threading.Event, stats: StatsWindow) -> None:
+        """Answer from the link's receiving thread: no hand-off to this thread per sample."""
+        lock = threading.Lock()
+        clock = self.clock
+
+        def on_state(state: PlantState) -> None:
+            with lock:
+                self._answer(state, clock.now_ns(), stats)
+
+        self.link.set_listener(on_state)
+        try:
+            while not stop.wait(0.05):
+                with lock:
+                    self._idle(clock.now_ns(), stats)
+        finally:
+            self.link.set_listener(None)

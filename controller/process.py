@@ -11,7 +11,8 @@ from typing import Any
 
 from afcbench.cli_args import add_scenario_arguments, scenario_from_args
 from afcbench.keys import Key
-from afcbench.link.zenoh import SupervisoryChannel, ZenohControllerLink
+from afcbench.link.factory import add_link_arguments, open_controller_link
+from afcbench.link.zenoh import SupervisoryChannel
 from afcbench.messages import ParamsPut, ReferencePut
 from afcbench.node import BenchNode, add_node_arguments, stop_on_signals
 from afcbench.rt import try_realtime
@@ -35,7 +36,7 @@ def register(subparsers: Any) -> None:
     parser.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S wall seconds")
     parser.add_argument("--stats-json", type=Path, default=None, metavar="FILE",
                         help="write the whole run's timing figures to FILE at exit")
-    parser.add_argument("--transport", choices=["zenoh"], default="zenoh", help="the state/command link (default zenoh)")
+    add_link_arguments(parser)
     group = parser.add_argument_group("real-time (best effort, never required)")
     group.add_argument("--cpu", type=int, default=None, help="pin the loop to this CPU")
     group.add_argument("--fifo", type=int, default=None, metavar="PRIORITY", help="SCHED_FIFO priority 1-99")
@@ -49,7 +50,7 @@ def run(args: argparse.Namespace) -> int:
         raise SystemExit("afcbench controller: error: --telemetry-every must be >= 1")
     stop = threading.Event()
     with BenchNode.from_args(args, role=ROLE) as node, stop_on_signals(stop):
-        link = ZenohControllerLink(node.session, bench=node.bench)
+        link = open_controller_link(args, session=node.session, bench=node.bench)
         puts = SupervisoryChannel(node.session, bench=node.bench, keys=[Key.PARAMS, Key.REFERENCE])
         try:
             loop = ControlLoop(
@@ -60,6 +61,7 @@ def run(args: argparse.Namespace) -> int:
                 publish_stats=node.put,
                 rejected_elsewhere=lambda: sum(puts.rejected.values()),
                 telemetry_every=args.telemetry_every,
+                reactive=True,  # answer from the link's receiving thread
             )
             _log.info("controller: %s, scheme %s, Ts = %g s, bench %s", scenario.name,
                          scenario.controller.scheme, scenario.controller.Ts, node.bench)

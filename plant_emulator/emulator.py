@@ -55,6 +55,9 @@ class EmulatorOptions:
     """None: :func:`default_watchdog_s`"""
     run_until: float | None = None
     """plant seconds to run; None: until stopped"""
+    reactive: bool = False
+    """lockstep: step from the link's receiving thread (for links that deliver on their own
+    thread, such as Zenoh's; not for the in-process memory link)"""
     stats_period_s: float = 1.0
 
 
@@ -224,37 +227,75 @@ class Emulator:
 
     # -- lockstep ----------------------------------------------------------------------
 
-    def _run_lockstep(self, stop: threading.Event, stats: StatsWindow) -> None:
-        clock, link, emulated = self.clock, self.link, self.emulated
+    def _lockstep_command(self, command: PlantCommand, now: int, stats: StatsWindow) -> bool:
+        """Take one command: advance exactly one Ts and publish the next state.
+
+        Returns True when the scenario's last sample has been answered.
+        """
+        if command.seq != self.seq:
+            self.stale_commands += 1  # a duplicate answer (to a republished state) or a stale one
+            return False
+        stats.latency(now - self._published_ns[command.seq % _RING])
+        stats.sample()
+        self._last_command_ns = now
+        self._armed = True
+        self._resume()
         last_seq = self._last_seq()
-        emulated.sample()
+        if last_seq is not None and self.seq >= last_seq:
+            return True
+        self._apply_friction_puts()
+        self.emulated.apply(command.u, until=(self.seq + 1) * self.Ts)
+        self.u = command.u
+        self.seq += 1
+        self.emulated.sample()
+        self._publish_state(now)
+        return False
+
+    def _lockstep_idle(self, now: int, stats: StatsWindow) -> None:
+        """No command for a while: flag the fault, publish the pending state again."""
+        if self._armed and now - self._last_command_ns > self.watchdog_ns:
+            self._trip(f"no command for sample {self.seq} in {(now - self._last_command_ns) / 1e6:.0f} ms")
+        self._publish_state(now)  # a (re)started controller picks up here
+
+    def _run_lockstep(self, stop: threading.Event, stats: StatsWindow) -> None:
+        clock, link = self.clock, self.link
+        self.emulated.sample()
         now = clock.now_ns()
         self._publish_state(now)
-        last_command_ns = now
-        waited_first = True  # no fault while the first command has yet to come
+        self._last_command_ns = now
+        wait_s = min(self.watchdog_ns, 50_000_000) / NS_PER_S
+        if self.options.reactive:
+            self._run_lockstep_reactive(stop, stats, wait_s)
+            return
         while not stop.is_set():
-            command = link.poll_command(min(self.watchdog_ns, 50_000_000) / NS_PER_S)
+            command = link.poll_command(wait_s)
             now = clock.now_ns()
             if command is None:
-                if not waited_first and now - last_command_ns > self.watchdog_ns:
-                    self._trip(f"no command for sample {self.seq} in {(now - last_command_ns) / 1e6:.0f} ms")
-                self._publish_state(now)  # again: a (re)started controller picks up here
-                self._stats_tick(stats, now)
-                continue
-            if command.seq != self.seq:
-                self.stale_commands += 1
-                continue
-            waited_first = False
-            stats.latency(now - self._published_ns[command.seq % _RING])
-            stats.sample()
-            last_command_ns = now
-            self._resume()
-            if last_seq is not None and self.seq >= last_seq:
+                self._lockstep_idle(now, stats)
+            elif self._lockstep_command(command, now, stats):
                 return
-            self._apply_friction_puts()
-            emulated.apply(command.u, until=(self.seq + 1) * self.Ts)
-            self.u = command.u
-            self.seq += 1
-            emulated.sample()
-            self._publish_state(now)
             self._stats_tick(stats, now)
+
+    def _run_lockstep_reactive(self, stop: threading.Event, stats: StatsWindow, wait_s: float) -> None:
+        """Step from the link's receiving thread: no hand-off to this thread per sample."""
+        lock = threading.Lock()
+        done = threading.Event()
+        clock = self.clock
+
+        def on_command(command: PlantCommand) -> None:
+            with lock:
+                if not done.is_set() and self._lockstep_command(command, clock.now_ns(), stats):
+                    done.set()
+
+        self.link.set_listener(on_command)
+        try:
+            progress = -1
+            while not stop.is_set() and not done.wait(wait_s):
+                with lock:
+                    now = clock.now_ns()
+                    if self.seq == progress:
+                        self._lockstep_idle(now, stats)
+                    progress = self.seq
+                    self._stats_tick(stats, now)
+        finally:
+            self.link.set_listener(None)

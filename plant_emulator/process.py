@@ -11,7 +11,8 @@ from typing import Any
 
 from afcbench.cli_args import add_scenario_arguments, scenario_from_args
 from afcbench.keys import Key
-from afcbench.link.zenoh import SupervisoryChannel, ZenohPlantLink
+from afcbench.link.factory import add_link_arguments, open_plant_link
+from afcbench.link.zenoh import SupervisoryChannel
 from afcbench.messages import FrictionPut
 from afcbench.node import BenchNode, add_node_arguments, stop_on_signals
 from afcbench.rt import try_realtime
@@ -44,7 +45,7 @@ def register(subparsers: Any) -> None:
     parser.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S wall seconds")
     parser.add_argument("--stats-json", type=Path, default=None, metavar="FILE",
                         help="write the whole run's timing figures to FILE at exit")
-    parser.add_argument("--transport", choices=["zenoh"], default="zenoh", help="the state/command link (default zenoh)")
+    add_link_arguments(parser)
     add_realtime_arguments(parser)
     add_node_arguments(parser)
     parser.set_defaults(func=run)
@@ -59,10 +60,11 @@ def run(args: argparse.Namespace) -> int:
         clock=ClockMode(args.clock),
         watchdog_s=watchdog_s,
         run_until=scenario.duration if explicit else None,
+        reactive=True,  # lockstep steps from the link's receiving thread
     )
     stop = threading.Event()
     with BenchNode.from_args(args, role=ROLE) as node, stop_on_signals(stop):
-        link = ZenohPlantLink(node.session, bench=node.bench)
+        link = open_plant_link(args, session=node.session, bench=node.bench)
         friction = SupervisoryChannel(node.session, bench=node.bench, keys=[Key.FRICTION])
         try:
             emulator = Emulator(

@@ -5,12 +5,14 @@ launched by path (NOTES: "Viser in a real browser"). Without it the fixtures *fa
 with the command that installs it — a dashboard test that silently skips tests nothing.
 
 Fixtures: ``chromium`` (one browser per test module), ``new_page`` (a factory of pages
-closed after the test). Helpers: :func:`open_dashboard`, :func:`slider_value`,
+closed after the test). :func:`idle_priority` lowers the browsers' CPU priority for a
+block, for tests that measure the bench's loops while browsers are open. Helpers: :func:`open_dashboard`, :func:`slider_value`,
 :func:`set_number`, :func:`poll`, :func:`pixel_variance`.
 """
 
 from __future__ import annotations
 
+import contextlib
 import io
 import os
 import shutil
@@ -51,59 +53,121 @@ def chromium_path() -> str:
     return CHROMIUM
 
 
-def _low_priority(path: str, directory: Path) -> str:
-    """A launcher running Chromium as SCHED_IDLE (and nice 19), unable to raise it again.
+def _launcher(path: str, directory: Path) -> str:
+    """A shell launcher for Chromium without CAP_SYS_NICE.
 
-    A user's browser runs on their own machine; here it shares the bench's two cores and
-    draws WebGL in software (~60 % of a core per browser at 20 Hz). A SCHED_IDLE task
-    yields the CPU the moment a normal task wakes, so the browsers only get what the
-    loops leave — a stand-in for remote browsers. (Measured: at nice 19 alone the
-    scheduler still let a browser run out its slice, ~1-3 ms, in front of a woken loop.)
-    Run as root, Chromium would also raise some of its threads to nice -8; without
-    CAP_SYS_NICE (dropped from the bounding set) it can do neither. The dashboard process
-    itself keeps its normal priority: it runs on the bench host in real use too.
+    Run as root, Chromium raises some of its threads to nice -8, above the bench's loops;
+    without CAP_SYS_NICE (dropped from the bounding set) it cannot, nor can it undo
+    :func:`idle_priority`.
     """
     prefix = ""
-    if shutil.which("chrt"):
-        prefix += "chrt --idle 0 "
     if os.geteuid() == 0 and shutil.which("setpriv"):
-        prefix = "setpriv --bounding-set -sys_nice --inh-caps -sys_nice " + prefix
-    wrapper = directory / "chromium-low-priority"
-    wrapper.write_text(f'#!/bin/sh\nexec {prefix}nice -n 19 "{path}" "$@"\n')
+        prefix = "setpriv --bounding-set -sys_nice --inh-caps -sys_nice "
+    wrapper = directory / "chromium"
+    wrapper.write_text(f'#!/bin/sh\nexec {prefix}"{path}" "$@"\n')
     wrapper.chmod(0o755)
     return str(wrapper)
 
 
+def _descendants(root: int) -> list[int]:
+    parents: dict[int, int] = {}
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                parents[int(entry.name)] = int((entry / "stat").read_text().rsplit(")", 1)[1].split()[1])
+            except (OSError, ValueError, IndexError):
+                continue
+    found, frontier = [], [root]
+    while frontier:
+        parent = frontier.pop()
+        children = [pid for pid, ppid in parents.items() if ppid == parent]
+        found += children
+        frontier += children
+    return found
+
+
+def _chromium_threads() -> list[int]:
+    threads = []
+    for pid in _descendants(os.getpid()):
+        try:
+            if Path(f"/proc/{pid}/comm").read_text().strip() != "chromium":
+                continue
+            threads += [int(task.name) for task in Path(f"/proc/{pid}/task").iterdir()]
+        except OSError:
+            continue
+    return threads
+
+
+@contextlib.contextmanager
+def idle_priority() -> Iterator[int]:
+    """Run this test's Chromium threads as SCHED_IDLE inside the block (yields how many).
+
+    A browser here draws WebGL in software, over a core's worth of CPU at the
+    dashboard's 20 Hz, on the bench's own two cores. A SCHED_IDLE thread yields the CPU
+    the moment a normal task wakes, so inside the block the browsers (still connected,
+    still served) only get what the loops leave: stand-ins for browsers on other
+    machines. (At nice 19 the scheduler still let a browser run out its slice, 1-3 ms,
+    in front of a woken loop.) Pages are loaded before, at normal priority: an idle
+    browser can take minutes to load one on a busy machine.
+    """
+    changed = []
+    for tid in _chromium_threads():
+        try:
+            os.sched_setscheduler(tid, os.SCHED_IDLE, os.sched_param(0))
+            changed.append(tid)
+        except OSError:  # the thread ended, or we may not (not root)
+            continue
+    try:
+        yield len(changed)
+    finally:
+        for tid in _chromium_threads():
+            try:
+                os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+            except OSError:
+                continue
+
+
 @pytest.fixture(scope="module")
-def chromium(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Any]:
-    """A headless Chromium (at low priority, see :func:`_low_priority`), shared by a module's tests."""
+def playwright_driver() -> Iterator[Any]:
     try:
         from playwright.sync_api import sync_playwright
     except ImportError:
         pytest.fail("playwright is needed for the browser tests: pip install playwright "
                     "(the browser itself comes from apt: apt-get install -y chromium)", pytrace=False)
-    path = _low_priority(chromium_path(), tmp_path_factory.mktemp("chromium"))
     with sync_playwright() as playwright:
-        browser = playwright.chromium.launch(executable_path=path, headless=True, args=list(CHROMIUM_ARGS))
-        try:
-            yield browser
-        finally:
-            browser.close()
+        yield playwright
 
 
-@pytest.fixture
-def new_page(chromium: Any) -> Iterator[Callable[..., Any]]:
-    """``new_page()`` -> a fresh page in its own context; every one is closed after the test."""
+def _launch(playwright: Any, directory: Path) -> Any:
+    executable = _launcher(chromium_path(), directory)
+    return playwright.chromium.launch(executable_path=executable, headless=True, args=list(CHROMIUM_ARGS))
+
+
+@pytest.fixture(scope="module")
+def chromium(playwright_driver: Any, tmp_path_factory: pytest.TempPathFactory) -> Iterator[Any]:
+    """A headless Chromium, shared by the tests of one module."""
+    browser = _launch(playwright_driver, tmp_path_factory.mktemp("chromium"))
+    yield browser
+    browser.close()
+
+
+def _page_factory(browser: Any) -> Iterator[Callable[..., Any]]:
     contexts: list[Any] = []
 
     def make(**options: Any) -> Any:
-        context = chromium.new_context(viewport=VIEWPORT, **options)
+        context = browser.new_context(viewport=VIEWPORT, **options)
         contexts.append(context)
         return context.new_page()
 
     yield make
     for context in contexts:
         context.close()
+
+
+@pytest.fixture
+def new_page(chromium: Any) -> Iterator[Callable[..., Any]]:
+    """``new_page()`` -> a fresh page in its own context; every one is closed after the test."""
+    yield from _page_factory(chromium)
 
 
 def open_dashboard(page: Any, url: str, *, timeout_s: float = 30.0) -> Any:

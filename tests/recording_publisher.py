@@ -70,7 +70,7 @@ def main() -> int:
     parser.add_argument("--events", default="", help="K:E,... telemetry error E at sample K")
     parser.add_argument("--supervisory", action="store_true")
     parser.add_argument("--invalid", action="store_true")
-    parser.add_argument("--wait-before-drop-us", type=int, default=50_000)
+    parser.add_argument("--wait-before-drop-us", type=int, default=1_000_000)
     parser.add_argument("--roles", default="", help="liveliness roles to declare, e.g. emulator,controller")
     args = parser.parse_args()
     if not 0 < args.samples <= 1_000_000:

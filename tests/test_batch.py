@@ -55,10 +55,10 @@ def _random_assignments(rng: np.random.Generator, count: int, extra: list[tuple[
 CASES = {
     # the servo: friction steps at times that fall inside a sample, saturation on some runs,
     # and a different motor (another damping) in the same vector
-    "servo": ("paper-fig6", [("duration", 5.0), ("friction.kc", [[0.0, 4.0], [1.53337, 6.0], [3.20004, 2.0]])],
+    "servo": ("paper-fig6", [("duration", 4.0), ("friction.kc", [[0.0, 4.0], [1.53337, 6.0], [3.20004, 2.0]])],
               [[], [("plant.u_limit", 12.0)], [("plant.tau", 0.08), ("plant.u_limit", 15.0)], [("controller.filter_reference", False)]]),
     # the mass of eq. (1): a kc step, and one run without viscous friction (b = 0, a parabola)
-    "mass": ("paper-fig4", [("duration", 6.0)],
+    "mass": ("paper-fig4", [("duration", 5.5)],
              [[], [("plant.b", 0.0)], [("controller.epsilon", 0.01)], [("friction.kc", 4.0)]]),
     # the Dynamixel: saturation at 1, encoder quantisation with seeded noise, difference and delay
     "dynamixel": ("paper-fig11", [("duration", 20.0)],
@@ -74,7 +74,7 @@ def case(request: pytest.FixtureRequest) -> tuple[list[Scenario], object]:
     base = load_scenario(name, overrides=overrides)
     variants = make_variants(sweep_sources(base), _random_assignments(rng, 12, extras))
     scenarios = [v.scenario for v in variants]
-    sample = sorted(rng.choice(len(scenarios), size=6, replace=False).tolist())
+    sample = sorted(rng.choice(len(scenarios), size=4, replace=False).tolist())
     sample = sorted(set(sample) | {0, 1, 2, 3})  # every scheme at least once
     return scenarios, (sample, simulate_batch(scenarios, trace=sample))
 

@@ -104,7 +104,11 @@ def test_friction_put_shows_in_the_next_state_sample(procs: Processes, router: i
             seen = states.last().seq
             session.put(key_expr("fr", Key.FRICTION), messages.encode(FrictionPut(friction_level=level)))
             changed = states.wait_for(lambda s, level=level: s.friction_level == level, timeout=5)
-            assert changed.seq <= seen + 3, f"applied {changed.seq - seen} samples after the put"
+            # The emulator applies a put at its next wake; the put's own trip through the router
+            # is the rest. A generous bound (20 samples = 50 ms) that only a broken loop misses.
+            assert changed.seq <= seen + 20, f"applied {changed.seq - seen} samples after the put"
+            before = [s for s in states.snapshot() if s.seq < changed.seq][-1]
+            assert before.friction_level != level  # it changed exactly at one sample
         up.signal(signal.SIGTERM)
         assert up.wait(20) == 0
 

@@ -37,17 +37,19 @@ from afcbench.zenoh_config import Mode, make_config, open_session
 from dashboard.programmes import FrictionPreset, ReferenceKind, friction_range, reference_programme
 from dashboard.state import TRACE_COLUMNS, BenchModel, SignalRing, Trace
 from tests.bench_helpers import Collector, Proc, Processes, endpoint, free_port, pid_alive, wait_for_port, wait_until
-from tests.browser import (  # noqa: F401  (chromium and new_page are fixtures)
+from tests.browser import (  # noqa: F401  (the fixtures: *chromium, new_*page, playwright_driver)
     choose,
     chromium,
     control_id,
     dropdown_value,
+    idle_priority,
     new_page,
     open_dashboard,
     pixel_variance,
     poll,
     set_number,
     slider,
+    playwright_driver,
     slider_value,
 )
 
@@ -347,15 +349,21 @@ def test_loop_timing_is_the_same_with_a_dashboard_and_two_browsers(
     loop_alone: dict[str, list[BenchStats]], dashboard: Dashboard, probe: BenchProbe, new_page: Any
 ) -> None:
     """bench/stats with no dashboard; with the dashboard and two browsers drawing it; and with
-    the dashboard frozen (SIGSTOP: its zenoh connection stalls, its socket buffers fill)."""
+    the dashboard frozen (SIGSTOP: its zenoh connection stalls, its socket buffers fill).
+
+    While measuring, the browsers run at idle CPU priority (tests/browser.py): they stand
+    for browsers on other machines, so the figures show what serving them costs the loop.
+    """
     pages = [open_dashboard(new_page(), dashboard.url) for _ in range(2)]
-    time.sleep(1.0)
-    watched = _stats_window(probe, STATS_WINDOW_S)
-    dashboard.proc.signal(signal.SIGSTOP)
-    try:
-        frozen = _stats_window(probe, STATS_WINDOW_S)
-    finally:
-        dashboard.proc.signal(signal.SIGCONT)
+    with idle_priority() as threads:
+        assert threads > 0
+        time.sleep(1.0)
+        watched = _stats_window(probe, STATS_WINDOW_S)
+        dashboard.proc.signal(signal.SIGSTOP)
+        try:
+            frozen = _stats_window(probe, STATS_WINDOW_S)
+        finally:
+            dashboard.proc.signal(signal.SIGCONT)
     report = {
         role: {"alone": _summary(loop_alone[role]), "dashboard + 2 browsers": _summary(watched[role]),
                "dashboard frozen": _summary(frozen[role])}
@@ -431,7 +439,7 @@ def test_presets_and_the_paper_programme(dashboard: Dashboard, probe: BenchProbe
 
 
 def test_browsers_share_the_controls_and_a_reconnect_leaves_the_loop_alone(
-    dashboard: Dashboard, probe: BenchProbe, new_page: Any
+    loop_alone: dict[str, list[BenchStats]], dashboard: Dashboard, probe: BenchProbe, new_page: Any
 ) -> None:
     first, second = open_dashboard(new_page(), dashboard.url), open_dashboard(new_page(), dashboard.url)
     set_number(first, "Friction kc", "3.5")
@@ -443,12 +451,11 @@ def test_browsers_share_the_controls_and_a_reconnect_leaves_the_loop_alone(
     set_number(third, "Friction kc", "2.5")
     poll(lambda: slider_value(first, "Friction kc") == 2.5, timeout_s=5.0, what="the first browser's slider")
     probe.states.wait_for(lambda s: s.friction_level == 2.5, timeout=5.0)
-    time.sleep(2.5)
+    time.sleep(1.5)
     for role in ("emulator", "controller"):
         window = probe.stats_since(start, role)
-        assert len(window) >= 2 and not window[-1].fault
-        assert _summary(window)["watchdog_faults"] == 0
-        assert _summary(window)["rate_hz"] == pytest.approx(400.0, rel=0.1)
+        assert not window[-1].fault
+        _assert_unchanged(loop_alone[role], window, {"alone": _summary(loop_alone[role]), "reconnect": _summary(window)})
 
 
 def test_the_record_button_writes_an_mcap(dashboard: Dashboard, probe: BenchProbe, new_page: Any) -> None:

@@ -26,7 +26,7 @@ import logging
 import math
 import threading
 from abc import ABC, abstractmethod
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from types import MappingProxyType, TracebackType
 from typing import Any, ClassVar, Generic, Self, TypeVar
@@ -142,6 +142,7 @@ class _LinkBase(ABC, Generic[_Tx, _Rx]):
         self._slot: _LatestSlot[_Rx] = _LatestSlot()
         self._rejections = RejectionCounter(logger=_log, what=f"{type(self).__name__} <- {self._receives.__name__}")
         self._sent = 0
+        self._listener: Callable[[Any], None] | None = None
         self._closed = False
         self._close_lock = threading.Lock()
 
@@ -168,6 +169,11 @@ class _LinkBase(ABC, Generic[_Tx, _Rx]):
         except MessageError as err:
             self._rejections.add(err.kind, str(err))
             return
+        listener = self._listener
+        if listener is not None:
+            self._slot.received += 1
+            listener(message)
+            return
         self._slot.offer(message)
 
     def _receive_fields(self, fields: Mapping[str, Any]) -> None:
@@ -186,6 +192,15 @@ class _LinkBase(ABC, Generic[_Tx, _Rx]):
     def _reject(self, kind: str, detail: str) -> None:
         """Count a payload the backend itself found unusable."""
         self._rejections.add(kind, detail)
+
+    def set_listener(self, listener: Callable[[_Rx], None] | None) -> None:
+        """Hand each valid message to ``listener`` on the receiving thread, instead of
+        keeping it for :meth:`poll` (``None``: back to polling).
+
+        A reactive loop answers from the transport's own thread and saves a thread
+        hand-off per message; the listener must be quick and must not raise.
+        """
+        self._listener = listener
 
     # -- the template methods the public API calls --------------------------------------
 

@@ -7,7 +7,7 @@ Cells: integers as written, floats in their shortest exact form (``repr``), bool
 JSON text. File names: the topic without its leading slash, ``/`` replaced by ``_``
 (``/plant/state`` -> ``plant_state.csv``). A file with several runs gets one folder per
 run (``DIR/<run>/plant_state.csv``, the run label with characters other than letters,
-digits, ``.``, ``-``, ``_`` and ``=`` replaced by ``_``); a single unlabelled run goes
+digits, ``.``, ``-``, ``_`` and ``=`` replaced by ``_``); a file with one run writes
 straight into ``DIR``.
 """
 

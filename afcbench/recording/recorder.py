@@ -180,9 +180,9 @@ class Recorder:
         self._not_put_reported: Counter[str] = Counter()
         self._high_water = 0
         self._file_opened_ns = time.time_ns()
-        self._stop_reason = "split"
+        self._stop_reason = "stopped"
+        self._closing = False
         self._window: TriggeredSink | None = None
-        self._files: SplitWriter | None = None
 
     # -- the file side ------------------------------------------------------------------
 
@@ -222,7 +222,7 @@ class Recorder:
             "file_index": str(index),
             "opened_unix_ns": str(self._file_opened_ns),
             "closed_unix_ns": str(time.time_ns()),
-            "end": self._stop_reason,
+            "end": self._stop_reason if self._closing else "split",
             "messages": json.dumps(writer.counts),
             "received": json.dumps(dict(self._file_received)),
             "gaps": json.dumps({topic: stats["gaps"] for topic, stats in seq.items()}),
@@ -300,7 +300,6 @@ class Recorder:
         declared, with the path of the first file.
         """
         files, sink = self._open_files()
-        self._files = files
         started = time.monotonic()
         subscribers: list[zenoh.Subscriber[Any]] = []
         token = None
@@ -314,7 +313,6 @@ class Recorder:
             deadline = None if self.options.duration_s is None else started + self.options.duration_s
             flush_every = self.options.flush_interval_s
             next_flush = started + flush_every
-            self._stop_reason = "stopped"
             while True:
                 done = self._drain(sink, _DRAIN_BATCH)
                 now = time.monotonic()
@@ -328,6 +326,8 @@ class Recorder:
                     break
                 if not done:
                     stop_event.wait(_IDLE_WAIT_S)
+        except OSError as err:  # a full disk, a removed folder
+            raise RecordingError(f"cannot write {files.writer.path}: {err}") from err
         finally:
             for subscriber in subscribers:
                 try:
@@ -344,6 +344,7 @@ class Recorder:
                 while self._drain(sink, _DRAIN_BATCH):
                     pass
             finally:
+                self._closing = True
                 files.close()
         return self._summary(files, time.monotonic() - started)
 
