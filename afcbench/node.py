@@ -9,12 +9,14 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import json
 import logging
 import signal
 import threading
 from collections.abc import Iterator
+from pathlib import Path
 from types import FrameType, TracebackType
-from typing import Self
+from typing import Any, Self
 
 import msgspec
 import zenoh
@@ -24,7 +26,7 @@ from afcbench.errors import TransportError
 from afcbench.keys import DEFAULT_BENCH, Key, key_expr, validate_bench_id
 from afcbench.zenoh_config import Mode, add_cli_arguments, config_from_args, open_session
 
-__all__ = ["BenchNode", "add_node_arguments", "stop_on_signals"]
+__all__ = ["BenchNode", "add_node_arguments", "add_realtime_arguments", "stop_after", "stop_on_signals", "write_json"]
 
 _log = logging.getLogger(__name__)
 
@@ -34,6 +36,28 @@ def add_node_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--bench", default=DEFAULT_BENCH, type=_bench_id, metavar="ID",
                         help=f"bench id: keys live under afc/ID/ (default {DEFAULT_BENCH})")
     add_cli_arguments(parser)
+
+
+def add_realtime_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--cpu`` and ``--fifo`` for a loop process (best effort, never required)."""
+    group = parser.add_argument_group("real-time (best effort, never required)")
+    group.add_argument("--cpu", type=int, default=None, help="pin the loop to this CPU")
+    group.add_argument("--fifo", type=int, default=None, metavar="PRIORITY",
+                       help="SCHED_FIFO priority 1-99 (needs the privilege; skipped with a warning otherwise)")
+
+
+def stop_after(stop: threading.Event, seconds: float | None) -> None:
+    """Set ``stop`` after ``seconds`` of wall time (nothing if None)."""
+    if seconds is not None:
+        timer = threading.Timer(seconds, stop.set)
+        timer.daemon = True
+        timer.start()
+
+
+def write_json(path: Path | None, data: dict[str, Any]) -> None:
+    """Write ``data`` as indented JSON to ``path`` (nothing if None)."""
+    if path is not None:
+        path.write_text(json.dumps(data, indent=2) + "\n", encoding="utf-8")
 
 
 def _bench_id(text: str) -> str:

@@ -28,6 +28,7 @@ __all__ = [
     "ControllerSettings",
     "SensorConfig",
     "PlantModel",
+    "nominal_poles",
     "load_scenario",
     "parse_scenario",
     "builtin_scenarios",
@@ -87,6 +88,17 @@ class ReferenceSettings:
     repeat: bool = False
 
 
+def nominal_poles(*, alpha: float | None, lambda_: float, omega: float | None, zeta: float | None) -> tuple[float, float]:
+    """``(a1, a0)`` of ``s^2 + a1 s + a0``: real poles ``-alpha, -lambda`` (eq. 5), or complex
+    ones from ``omega`` and ``zeta`` (then lambda is only the update law's)."""
+    if omega is not None:
+        zeta = 1.0 if zeta is None else zeta
+        return 2.0 * zeta * omega, omega**2
+    if alpha is None:
+        raise ScenarioError("controller: give alpha (poles -alpha, -lambda) or omega and zeta")
+    return alpha + lambda_, alpha * lambda_
+
+
 @dataclass(frozen=True, kw_only=True)
 class ControllerSettings:
     scheme: str
@@ -106,11 +118,7 @@ class ControllerSettings:
     @property
     def poles(self) -> tuple[float, float]:
         """``(a1, a0)`` of the nominal closed loop s^2 + a1 s + a0 (eq. 5, 48)."""
-        if self.omega is not None:
-            zeta = 1.0 if self.zeta is None else self.zeta
-            return 2.0 * zeta * self.omega, self.omega**2
-        alpha = float(self.alpha)  # type: ignore[arg-type]
-        return alpha + self.lambda_, alpha * self.lambda_
+        return nominal_poles(alpha=self.alpha, lambda_=self.lambda_, omega=self.omega, zeta=self.zeta)
 
 
 @dataclass(frozen=True, kw_only=True)

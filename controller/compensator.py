@@ -25,7 +25,7 @@ from typing import Any
 
 from afcbench.messages import PlantCommand, Telemetry
 from afcbench.reference import Reference
-from afcbench.scenario import Scenario
+from afcbench.scenario import Scenario, nominal_poles
 from controller.reference_filter import ReferenceFilter
 
 __all__ = ["Compensator", "CompensatorConfig", "Scheme", "sigma1", "sgn"]
@@ -95,12 +95,7 @@ class CompensatorConfig:
     @property
     def poles(self) -> tuple[float, float]:
         """``(a1, a0)`` of the desired closed loop ``s^2 + a1 s + a0``."""
-        if self.omega is not None:
-            zeta = 1.0 if self.zeta is None else self.zeta
-            return 2.0 * zeta * self.omega, self.omega**2
-        if self.alpha is None:
-            raise ValueError("CompensatorConfig needs alpha or omega")
-        return self.alpha + self.lambda_, self.alpha * self.lambda_
+        return nominal_poles(alpha=self.alpha, lambda_=self.lambda_, omega=self.omega, zeta=self.zeta)
 
     @property
     def gains(self) -> tuple[float, float, float]:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import threading
 from pathlib import Path
@@ -14,7 +13,7 @@ from afcbench.keys import Key
 from afcbench.link.factory import add_link_arguments, open_controller_link
 from afcbench.link.zenoh import SupervisoryChannel
 from afcbench.messages import ParamsPut, ReferencePut
-from afcbench.node import BenchNode, add_node_arguments, stop_on_signals
+from afcbench.node import BenchNode, add_node_arguments, add_realtime_arguments, stop_after, stop_on_signals, write_json
 from afcbench.rt import try_realtime
 from controller.loop import ControlLoop
 
@@ -37,9 +36,7 @@ def register(subparsers: Any) -> None:
     parser.add_argument("--stats-json", type=Path, default=None, metavar="FILE",
                         help="write the whole run's timing figures to FILE at exit")
     add_link_arguments(parser)
-    group = parser.add_argument_group("real-time (best effort, never required)")
-    group.add_argument("--cpu", type=int, default=None, help="pin the loop to this CPU")
-    group.add_argument("--fifo", type=int, default=None, metavar="PRIORITY", help="SCHED_FIFO priority 1-99")
+    add_realtime_arguments(parser)
     add_node_arguments(parser)
     parser.set_defaults(func=run)
 
@@ -66,16 +63,12 @@ def run(args: argparse.Namespace) -> int:
             _log.info("controller: %s, scheme %s, Ts = %g s, bench %s", scenario.name,
                          scenario.controller.scheme, scenario.controller.Ts, node.bench)
             try_realtime(cpu=args.cpu, fifo_priority=args.fifo)
-            if args.duration is not None:
-                timer = threading.Timer(args.duration, stop.set)
-                timer.daemon = True
-                timer.start()
+            stop_after(stop, args.duration)
             totals = loop.run(stop)
         finally:
             puts.close()
             link.close()
     _log.info("controller: %d samples answered, compute p50 %.0f us p99 %.0f us, %d states skipped, %d rejected",
                  totals.samples, totals.latency_p50_us, totals.latency_p99_us, totals.deadline_misses, totals.rejected)
-    if args.stats_json is not None:
-        args.stats_json.write_text(json.dumps(totals.as_dict(), indent=2) + "\n", encoding="utf-8")
+    write_json(args.stats_json, totals.as_dict())
     return 0

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import threading
 from pathlib import Path
@@ -14,22 +13,15 @@ from afcbench.keys import Key
 from afcbench.link.factory import add_link_arguments, open_plant_link
 from afcbench.link.zenoh import SupervisoryChannel
 from afcbench.messages import FrictionPut
-from afcbench.node import BenchNode, add_node_arguments, stop_on_signals
+from afcbench.node import BenchNode, add_node_arguments, add_realtime_arguments, stop_after, stop_on_signals, write_json
 from afcbench.rt import try_realtime
 from plant_emulator.emulator import ClockMode, Emulator, EmulatorOptions, default_watchdog_s
 
-__all__ = ["register", "run", "add_realtime_arguments"]
+__all__ = ["register", "run"]
 
 _log = logging.getLogger(__name__)
 
 ROLE = "emulator"
-
-
-def add_realtime_arguments(parser: argparse.ArgumentParser) -> None:
-    group = parser.add_argument_group("real-time (best effort, never required)")
-    group.add_argument("--cpu", type=int, default=None, help="pin the loop to this CPU")
-    group.add_argument("--fifo", type=int, default=None, metavar="PRIORITY",
-                       help="SCHED_FIFO priority 1-99 (needs the privilege; skipped with a warning otherwise)")
 
 
 def register(subparsers: Any) -> None:
@@ -82,10 +74,7 @@ def run(args: argparse.Namespace) -> int:
                 f", {scenario.duration:g} s of plant time" if explicit else ", until stopped",
             )
             try_realtime(cpu=args.cpu, fifo_priority=args.fifo)
-            if args.duration is not None:
-                timer = threading.Timer(args.duration, stop.set)
-                timer.daemon = True
-                timer.start()
+            stop_after(stop, args.duration)
             totals = emulator.run(stop)
         finally:
             friction.close()
@@ -96,6 +85,5 @@ def run(args: argparse.Namespace) -> int:
         totals.samples, totals.rate_hz, totals.latency_p50_us, totals.latency_p99_us,
         totals.deadline_misses, totals.rejected, totals.watchdog_faults,
     )
-    if args.stats_json is not None:
-        args.stats_json.write_text(json.dumps(totals.as_dict(), indent=2) + "\n", encoding="utf-8")
+    write_json(args.stats_json, totals.as_dict())
     return 0

@@ -23,6 +23,17 @@ from afcbench.zenoh_config import make_config
 ROOT = Path(__file__).resolve().parent.parent
 
 
+class TelemetrySink:
+    """A recording sink for ``simulate_run`` that keeps the telemetry messages."""
+
+    def __init__(self) -> None:
+        self.telemetry: list[Any] = []
+
+    def add(self, message: Any, *, log_time_ns: int, publish_time_ns: int | None = None, run: str | None = None) -> None:
+        if type(message).__name__ == "Telemetry":
+            self.telemetry.append(message)
+
+
 def free_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
         s.bind(("127.0.0.1", 0))

@@ -44,14 +44,15 @@ def wait_until(predicate: Callable[[], bool], *, timeout: float, what: str) -> N
     raise AssertionError(f"timed out after {timeout} s waiting for {what}")
 
 
-ROUTER_DROP_WAIT_US = 20_000
+ROUTER_DROP_WAIT_US = 100_000
 """How long the tests' router waits for room in a link's queue before it drops a message.
 
 zenoh's default, 1 ms, is missed now and then by the router's own threads on a busy 2-core
-machine (measured here: a trivial subscriber lost 0-7 and the recorder 0-18 of 9,000
-messages; with 20 ms, none in 8 runs): a loss inside the router, before anything reaches
-the recorder. The recorder's own losses stay visible: its queue counts what it drops, and
-the socket buffer in front of it holds far more than 20 ms of a bench."""
+machine: the recorder and an independent subscriber beside it then miss exactly the same
+``seq``s — a loss inside the router, before anything reaches the recorder (measured: 0-18
+of 9,000 messages per run at the default; 0 in most runs with 20 ms, and a few under a
+load average of 7). The recorder's own losses stay visible: its queue counts what it
+drops, and the socket buffer in front of it holds far more than this wait of a bench."""
 
 
 class Router:

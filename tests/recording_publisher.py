@@ -83,7 +83,7 @@ def main() -> int:
     config = make_config(mode="client", connect=[args.connect])
     # Three puts at once from one process onto zenoh's 2-batch queue: with the default
     # 1 ms wait-before-drop a busy 2-core machine drops some *here*, before the router,
-    # which is no test of the recorder. The router -> recorder hop keeps zenoh's defaults.
+    # which is no test of the recorder (see ROUTER_DROP_WAIT_US in recording_helpers).
     config.insert_json5("transport/link/tx/queue/congestion_control/drop/wait_before_drop",
                         str(args.wait_before_drop_us))
     session = open_session(config)

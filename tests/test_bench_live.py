@@ -14,7 +14,7 @@ from afcbench.keys import Key, key_expr
 from afcbench.messages import BenchStats, FrictionPut, PlantState, Telemetry
 from afcbench.scenario import load_scenario
 from afcbench.simulate import simulate_run
-from tests.bench_helpers import Collector, Processes, client, endpoint, free_port, pid_alive, wait_for_port, wait_until
+from tests.bench_helpers import Collector, TelemetrySink, Processes, client, endpoint, free_port, pid_alive, wait_for_port, wait_until
 
 
 @pytest.fixture()
@@ -34,19 +34,10 @@ def router(procs: Processes) -> int:
     return port
 
 
-class _Sink:
-    def __init__(self) -> None:
-        self.telemetry: list[Telemetry] = []
-
-    def add(self, message, *, log_time_ns, publish_time_ns=None, run=None) -> None:
-        if isinstance(message, Telemetry):
-            self.telemetry.append(message)
-
-
 def test_lockstep_up_reproduces_the_offline_run(procs: Processes, router: int) -> None:
     overrides = ["--set", "duration=0.3", "--run", "P = 5"]
     scenario = load_scenario("paper-fig6", overrides=["duration=0.3"]).runs()[1]
-    offline = _Sink()
+    offline = TelemetrySink()
     simulate_run(scenario, sink=offline)
     with client(router) as session:
         telemetry = Collector(session, "ls", Key.TELEMETRY)
@@ -76,7 +67,7 @@ def _run_wall(procs: Processes, router: int, bench: str, *extra: str) -> tuple[l
 def test_wall_clock_removes_the_steady_state_error_like_offline(procs: Processes, router: int) -> None:
     telemetry, states, stats = _run_wall(procs, router, "wall", "servo-bench", "--set", "duration=8.2")
     scenario = load_scenario("servo-bench", overrides=["duration=8.2"])
-    offline = _Sink()
+    offline = TelemetrySink()
     simulate_run(scenario, sink=offline)
     # The hold from t = 1 to 4 s at 1.5 rad: the friction (kc = 2 V, 0.95 rad of P-action) is
     # compensated and the hold ends inside the dead zone, live as offline.

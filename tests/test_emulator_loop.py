@@ -13,15 +13,7 @@ from afcbench.scenario import load_scenario
 from afcbench.simulate import simulate_run
 from controller.loop import ControlLoop
 from plant_emulator.emulator import ClockMode, Emulator, EmulatorOptions
-
-
-class _Sink:
-    def __init__(self) -> None:
-        self.telemetry: list[Telemetry] = []
-
-    def add(self, message, *, log_time_ns, publish_time_ns=None, run=None) -> None:
-        if isinstance(message, Telemetry):
-            self.telemetry.append(message)
+from tests.bench_helpers import TelemetrySink
 
 
 def _start_controller(scenario, link, telemetry: list, stats: list) -> tuple[threading.Event, threading.Thread]:
@@ -43,7 +35,7 @@ def test_lockstep_over_memory_link_matches_simulate_bit_for_bit() -> None:
     totals = emulator.run(threading.Event())
     stop.set()
     thread.join(5)
-    offline = _Sink()
+    offline = TelemetrySink()
     simulate_run(scenario, sink=offline)
     assert totals.samples == len(offline.telemetry) == 5001
     assert telemetry == offline.telemetry

@@ -199,14 +199,13 @@ def test_trigger_writes_only_the_windows_around_events(lab: Lab, tmp_path: Path)
         for m in items:
             assert any(start <= m["log_time"] <= end for start, end in expected_windows), (topic, m)
     for topic in SEQ_TOPICS:
-        values = seqs(contents, topic)
-        first = [v for v in values if v < 1300]
-        second = [v for v in values if v >= 1300]
-        for window in (first, second):  # each window is one unbroken stretch
-            assert window == list(range(window[0], window[-1] + 1)), topic
-        assert first[0] < 600 - 120 and first[-1] > 700 + 220  # ~0.2 s before, ~0.3 s after
-        assert second[0] < 1900 - 120 and second[-1] > 1900 + 220
-        assert first[0] > 600 - 300 and first[-1] < 700 + 400 and second[0] > 1900 - 300
+        items = contents["topics"][topic]
+        for start, end in expected_windows:  # each window: one unbroken stretch, edge to edge
+            inside = [m for m in items if start <= m["log_time"] <= end]
+            values = [m["data"]["seq"] for m in inside]
+            assert values == list(range(values[0], values[-1] + 1)), topic
+            assert inside[0]["log_time"] - start < 100_000_000, topic  # a message every ms
+            assert end - inside[-1]["log_time"] < 100_000_000, topic
     record = recorder_stats(contents["metadata"])
     assert record["received"]["/plant/state"] == 2600, record  # everything was received, little written
     assert record["messages"]["/plant/state"] < 1600
