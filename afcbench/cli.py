@@ -20,17 +20,18 @@ __all__ = ["main", "build_parser"]
 
 # Modules that contribute subcommands, in the order of ``afcbench --help``.
 _COMMAND_MODULES = (
-    "afcbench.commands.simulate",
-    "afcbench.commands.sweep",
-    "afcbench.commands.tune",
-    "afcbench.report",
-    "afcbench.commands.recording",
-    "afcbench.router",
-    "afcbench.commands.bench",
-    "dashboard.command",
+    "afcbench.launcher",
     "plant_emulator.process",
     "controller.process",
-    "afcbench.launcher",
+    "dashboard.command",
+    "afcbench.router",
+    "afcbench.commands.status",
+    "afcbench.commands.recording",
+    "afcbench.commands.simulate",
+    "afcbench.report",
+    "afcbench.commands.sweep",
+    "afcbench.commands.tune",
+    "afcbench.commands.bench",
 )
 
 
@@ -60,6 +61,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     except KeyboardInterrupt:
         return 130
+    except BrokenPipeError:  # output piped into `head` and the like
+        sys.stderr.close()
+        return 0
 
 
 if __name__ == "__main__":

@@ -14,6 +14,7 @@ import faulthandler
 import io
 import json
 import logging
+import math
 import signal
 import sys
 import threading
@@ -170,9 +171,9 @@ def _run_record(args: argparse.Namespace) -> int:
     )
     config = config_from_args(args, Mode.CLIENT)
     stop = threading.Event()
-    dump = _dump_threads_on_sigusr1()
     with stop_on_signals(stop):
         session = open_session(config)
+        dump = _dump_threads_on_sigusr1()
         try:
             recorder = Recorder(session, options)
 
@@ -335,10 +336,12 @@ def _run_compare(args: argparse.Namespace) -> int:
     with one_line_warnings("compare"):
         a, b = open_recording(args.a), open_recording(args.b)
     units = dict(METRICS)
-    rows = []
-    for run_a, run_b in pair_runs(a, b, args.run):
-        rows.extend(compare_runs(metrics_of(a, run_a), metrics_of(b, run_b),
-                                 tolerance=args.tolerance, atol=args.atol))
+    pairs = [
+        (run_a, run_b, compare_runs(metrics_of(a, run_a), metrics_of(b, run_b),
+                                    tolerance=args.tolerance, atol=args.atol))
+        for run_a, run_b in pair_runs(a, b, args.run)
+    ]
+    rows = [row for _a, _b, comparisons in pairs for row in comparisons]
     worse = any(row.worse for row in rows)
     if args.json:
         print(json.dumps({
@@ -347,17 +350,18 @@ def _run_compare(args: argparse.Namespace) -> int:
             "metrics": [dataclasses.asdict(row) | {"change": row.change} for row in rows],
         }, indent=2))
         return 1 if worse else 0
-    print(f"A = {args.a}\nB = {args.b}\n(B worse when m_B - m_A > {args.tolerance:g} * |m_A| + {args.atol:g})")
-    header = f"{'run':<16} {'metric':<24} {'A':>12} {'B':>12} {'change':>9}  verdict"
-    print(header)
-    for row in rows:
-        run = row.run_a if row.run_a == row.run_b else f"{row.run_a}|{row.run_b}"
-        change = row.change
-        change_text = "n/a" if change is None else ("inf" if change == float("inf") else f"{change:+.2%}")
-        verdict = "WORSE" if row.worse else ("-" if row.a is None or row.b is None else "ok")
-        metric = f"{row.metric} [{units[row.metric]}]"
-        print(f"{run or '-':<16} {metric:<24} {_format(row.a):>12} {_format(row.b):>12} {change_text:>9}  {verdict}")
-    print("B is worse than A" if worse else "B is not worse than A")
+    print(f"B is worse on a metric when m_B - m_A > {args.tolerance:g} * |m_A| + {args.atol:g}")
+    for run_a, run_b, comparisons in pairs:
+        print(f"\nA = {args.a}" + (f" [{run_a}]" if run_a else ""))
+        print(f"B = {args.b}" + (f" [{run_b}]" if run_b else ""))
+        print(f"{'metric':<28} {'A':>13} {'B':>13} {'change':>10}  verdict")
+        for row in comparisons:
+            change = row.change
+            change_text = "n/a" if change is None else ("inf" if math.isinf(change) else f"{change:+.2%}")
+            verdict = "WORSE" if row.worse else ("-" if row.a is None or row.b is None else "ok")
+            metric = f"{row.metric} [{units[row.metric]}]"
+            print(f"{metric:<28} {_format(row.a):>13} {_format(row.b):>13} {change_text:>10}  {verdict}")
+    print("\nB is worse than A" if worse else "\nB is not worse than A")
     return 1 if worse else 0
 
 

@@ -95,7 +95,7 @@ def export_csv(
             raise RecordingError(f"cannot create {folder}: {err}") from err
         for topic in recording.topics(run):
             written.append(_write_topic(recording, topic, run, folder / csv_name(topic)))
-    logger.info("exported %d files to %s", len(written), out)
+    logger.debug("exported %d files to %s", len(written), out)
     return written
 
 

@@ -236,7 +236,7 @@ class Recorder:
         self._written.update(writer.counts)
         if self._window is not None:
             writer.add_metadata("trigger", self._window.metadata())
-        logger.info("closing %s: %s", writer.path, record["messages"])
+        logger.debug("closing %s: %s", writer.path, record["messages"])
         fresh = SeqTracker()
         fresh.continue_from(self._file_seq)
         self._file_seq = fresh
@@ -306,7 +306,7 @@ class Recorder:
         try:
             subscribers = self._subscribe()
             token = declare_alive(self.session, self.options.bench, ROLE)
-            logger.info("recording bench %s into %s", self.options.bench, files.writer.path)
+            logger.debug("recording bench %s into %s", self.options.bench, files.writer.path)
             if ready is not None:
                 ready(list(files.paths))
             started = time.monotonic()

@@ -73,7 +73,7 @@ def recover(source: str | Path, out: str | Path, *, chunk_size: int = 1 << 20) -
             target.close()
     finally:
         stream.close()
-    logger.info("recovered %s -> %s: %s", source, out, result.messages)
+    logger.debug("recovered %s -> %s: %s", source, out, result.messages)
     return result
 
 

@@ -104,7 +104,7 @@ class SplitWriter:
             }
         writer = RecordingWriter(path, metadata=metadata, chunk_size=self._chunk_size)
         self.paths.append(path)
-        logger.info("writing %s", path)
+        logger.debug("writing %s", path)
         return writer
 
     @property

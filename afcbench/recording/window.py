@@ -106,7 +106,7 @@ class TriggeredSink:
             return
         self._until = end
         self.windows.append([start, end])
-        logger.info("trigger %r: window from %d ns", self.trigger.text, start)
+        logger.debug("trigger %r: window from %d ns", self.trigger.text, start)
 
     def _write(self, message: msgspec.Struct, log_time_ns: int, publish_time_ns: int | None) -> None:
         self._sink.add(message, log_time_ns=log_time_ns, publish_time_ns=publish_time_ns)
