@@ -54,8 +54,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     level = logging.WARNING if args.quiet else logging.INFO - 10 * min(args.verbose, 1)
     logging.basicConfig(level=level, format="%(asctime)s %(name)s %(levelname)s: %(message)s")
+    from afcbench.commands.recording import one_line_warnings
+
     try:
-        return int(args.func(args) or 0)
+        with one_line_warnings(args.command):
+            return int(args.func(args) or 0)
     except AfcbenchError as err:
         print(f"afcbench {args.command}: error: {err}", file=sys.stderr)
         return 2

@@ -6,7 +6,7 @@ processes assigned to that host (matched by ``--host-name NAME``, default the ma
 hostname), so the same file is copied to every machine of the bench::
 
     bench = "rig1"                       # bench id: keys under afc/rig1/
-    scenario = "servo-bench"             # optional: a file (relative to this one) or a built-in name
+    scenario = "servo-bench"             # optional: a scenario file or a built-in name
     set = ["controller.P=5"]             # optional --set overrides
     connect = ["tcp/10.0.0.1:7447"]      # optional: where clients connect (default: their config file's)
 
@@ -14,7 +14,7 @@ hostname), so the same file is copied to every machine of the bench::
     role = "router"                      # router | emulator | controller | dashboard | recorder
     host = "hub"
     listen = ["tcp/10.0.0.1:7447"]       # router only
-    zenoh_config = "lab/router.json5"    # optional, relative to this file
+    zenoh_config = "deploy/lab/router.json5"   # optional
 
     [[process]]
     role = "emulator"
@@ -24,11 +24,13 @@ hostname), so the same file is copied to every machine of the bench::
     [[process]]
     role = "recorder"
     host = "hub"
-    out = "/var/lib/afcbench/rig1.mcap"  # recorder only, required
+    out = "rig1.mcap"                    # recorder only, required
 
 A process's ``connect`` overrides the file's; a router's ``connect`` links it to other
-routers. Relative paths in the *zenoh* files (certificates) are relative to the working
-directory of ``afcbench up``. Unknown keys, roles or bad endpoints fail at load, naming them.
+routers. Every relative path, in the lab file and in the zenoh files it names (certificates),
+is relative to the working directory of ``afcbench up`` (``/etc/afcbench`` for the systemd
+units), so one directory holds the lab's configuration. Unknown keys, roles or bad endpoints
+fail at load, naming them.
 """
 
 from __future__ import annotations
@@ -122,14 +124,13 @@ def _endpoints(value: Any, *, key: str, listening: bool = False) -> tuple[str, .
         raise LabError(str(err)) from err
 
 
-def _path(value: Any, *, key: str, base: Path) -> Path:
+def _path(value: Any, *, key: str) -> Path:
     if not isinstance(value, str) or not value:
         raise LabError(f"{key} must be a path (a non-empty string), got {value!r}")
-    path = Path(value).expanduser()
-    return path if path.is_absolute() else base / path
+    return Path(value).expanduser()
 
 
-def _process(entry: Any, *, index: int, base: Path) -> LabProcess:
+def _process(entry: Any, *, index: int) -> LabProcess:
     where = f"process[{index}]"
     if not isinstance(entry, dict):
         raise LabError(f"{where} must be a table ([[process]])")
@@ -155,12 +156,12 @@ def _process(entry: Any, *, index: int, base: Path) -> LabProcess:
     return LabProcess(
         role=role,
         host=host,
-        zenoh_config=_path(entry["zenoh_config"], key=f"{where}.zenoh_config", base=base)
+        zenoh_config=_path(entry["zenoh_config"], key=f"{where}.zenoh_config")
         if "zenoh_config" in entry else None,
         connect=_endpoints(entry.get("connect", []), key=f"{where}.connect"),
         listen=_endpoints(entry.get("listen", []), key=f"{where}.listen", listening=True),
         args=_strings(entry.get("args", []), key=f"{where}.args"),
-        out=_path(entry["out"], key=f"{where}.out", base=base) if "out" in entry else None,
+        out=_path(entry["out"], key=f"{where}.out") if "out" in entry else None,
     )
 
 
@@ -176,11 +177,10 @@ def load_lab(path: str | Path) -> Lab:
     unknown = sorted(set(data) - _TOP_KEYS)
     if unknown:
         raise LabError(f"lab file {path}: unknown key {unknown[0]!r} (known: {', '.join(sorted(_TOP_KEYS))})")
-    base = path.resolve().parent
     entries = data.get("process", [])
     if not isinstance(entries, list) or not entries:
         raise LabError(f"lab file {path}: no [[process]] entries")
-    processes = tuple(_process(entry, index=i, base=base) for i, entry in enumerate(entries))
+    processes = tuple(_process(entry, index=i) for i, entry in enumerate(entries))
     seen: set[tuple[str, Role]] = set()
     for process in processes:
         if (process.host, process.role) in seen:
@@ -195,8 +195,6 @@ def load_lab(path: str | Path) -> Lab:
     if scenario is not None:
         if not isinstance(scenario, str) or not scenario:
             raise LabError(f"lab file {path}: scenario must be a file or a built-in name, got {scenario!r}")
-        if (base / scenario).is_file():
-            scenario = str(base / scenario)
     return Lab(
         path=path,
         bench=bench,

@@ -148,14 +148,43 @@ class Bench:
         return children
 
     def start(self) -> None:
+        """Start every process in order; the emulator only once the recorder and the
+        controller are alive on the bench, so no sample goes unrecorded or unanswered."""
         env = dict(os.environ)
         if not self.embedded_router:
             wait_for_tcp(self.endpoint, timeout_s=2.0)
         for child in self.plan():
+            if child.name == "emulator":
+                self._wait_alive([c for c in self.children if c.name in ("recorder", "controller")])
             child.start(env=env)
             self.children.append(child)
             if child.name == "router":
                 wait_for_tcp(self.endpoint, timeout_s=10.0, process=child)
+
+    def _wait_alive(self, children: list[Child], *, timeout_s: float = 20.0) -> None:
+        """Wait for the liveliness tokens of ``children`` on this bench."""
+        if not children:
+            return
+        from afcbench.link.zenoh import list_alive
+        from afcbench.zenoh_config import make_config, open_session
+
+        session = open_session(make_config(mode="client", connect=[self.endpoint]))
+        try:
+            deadline = time.monotonic() + timeout_s
+            while True:
+                alive = list_alive(session, self.args.bench, timeout_s=0.5).get(self.args.bench, set())
+                waiting = [c for c in children if c.name not in alive]
+                if not waiting:
+                    return
+                for child in waiting:
+                    if child.poll() is not None:
+                        raise LaunchError(f"{child.name} (pid {child.pid}) exited with code {child.poll()} while starting")
+                if time.monotonic() > deadline:
+                    names = ", ".join(c.name for c in waiting)
+                    raise LaunchError(f"{names} did not come alive on bench {self.args.bench} in {timeout_s:.0f} s")
+                time.sleep(0.05)
+        finally:
+            session.close()
 
     def first_exit(self) -> Child | None:
         for child in self.children:
@@ -193,10 +222,21 @@ def register(subparsers: Any) -> None:
     parser.add_argument("--watchdog", type=float, default=None, metavar="MS", help="the emulator's watchdog (ms)")
     parser.add_argument("--telemetry-every", type=int, default=1, metavar="N",
                         help="controller telemetry for one sample in N (default 1)")
+    parser.add_argument("--config", default=None, metavar="LAB.toml",
+                        help="a lab file naming which roles run on which host: start only this host's "
+                        "(see afcbench.lab and deploy/README.md)")
+    parser.add_argument("--host-name", default=None, metavar="NAME",
+                        help="with --config: this host's name in the lab file (default: the hostname)")
     parser.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    if getattr(args, "config", None) is not None:
+        from afcbench.lab import run_lab
+
+        return run_lab(args)
+    if getattr(args, "host_name", None) is not None:
+        raise LaunchError("--host-name only applies with --config LAB.toml")
     validate_bench_id(args.bench)
     validate_endpoint(args.listen, option="--listen", listening=True)
     if args.connect is not None:

@@ -26,6 +26,7 @@ __all__ = [
     "ParamsPut",
     "ReferencePut",
     "BenchStats",
+    "CanFrame",
     "SCHEMES",
     "MESSAGE_OF_KEY",
     "encode",
@@ -150,6 +151,23 @@ class BenchStats(_Message, forbid_unknown_fields=False):
     fault: bool = False
 
 
+class CanFrame(_Message):
+    """``/can/frames`` (MCAP only, no Zenoh key, hence no ``_key``): one raw frame as the
+    CAN bus carried it, written by the recorder in CAN mode (SPEC §6)."""
+
+    timestamp: float
+    """the bus's receive time, s since the Unix epoch (python-can's ``Message.timestamp``)"""
+    id: int
+    """arbitration id (11 bits, or 29 when ``extended``)"""
+    data: str
+    """the data bytes as lower-case hex, two digits per byte"""
+    dlc: int
+    extended: bool = False
+    remote: bool = False
+    error: bool = False
+    fd: bool = False
+
+
 MESSAGE_OF_KEY: dict[Key, type[_Message]] = {
     cls._key: cls
     for cls in (PlantState, PlantCommand, FrictionPut, Telemetry, ParamsPut, ReferencePut, BenchStats)
@@ -200,6 +218,13 @@ def _check_range(message: _Message) -> None:
         times = [p[0] for p in message.points]
         if times[0] < 0.0 or any(b < a for a, b in zip(times, times[1:])):
             raise MessageError("reference point times must be >= 0 and non-decreasing", kind="range")
+    elif isinstance(message, CanFrame):
+        if not 0 <= message.id < (1 << 29 if message.extended else 1 << 11) or not 0 <= message.dlc <= 64:
+            raise MessageError(f"CanFrame id 0x{message.id:X} / dlc {message.dlc} out of range", kind="range")
+        try:
+            bytes.fromhex(message.data)
+        except ValueError as err:
+            raise MessageError(f"CanFrame data {message.data!r} is not hex", kind="fields") from err
     elif isinstance(message, (PlantState, PlantCommand, Telemetry)):
         if isinstance(message, PlantCommand) and not -MAX_COMMAND <= message.u <= MAX_COMMAND:
             raise MessageError(f"command u = {message.u:g} is outside [-{MAX_COMMAND:g}, {MAX_COMMAND:g}]", kind="range")

@@ -40,7 +40,7 @@ def _about_x(angle: float) -> tuple[float, float, float, float]:
 def friction_colour(fraction: float) -> tuple[int, int, int]:
     """Grey at no friction to red at the top of the range."""
     f = min(max(fraction, 0.0), 1.0)
-    r, g, b = (int(round(a + (b - a) * f)) for a, b in zip(_GREY, _RED))
+    r, g, b = (int(round(a + (b - a) * f)) for a, b in zip(_GREY, _RED, strict=True))
     return (r, g, b)
 
 

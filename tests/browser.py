@@ -15,6 +15,7 @@ from __future__ import annotations
 import contextlib
 import io
 import os
+import re
 import shutil
 import time
 from collections.abc import Callable, Iterator
@@ -38,7 +39,12 @@ INSTALL_HINT = (
     "Install it with `sudo apt-get install -y chromium` (Debian/Ubuntu; CI does this), "
     "or point AFCBENCH_CHROMIUM at a Chromium binary."
 )
-VIEWPORT = {"width": 1600, "height": 1000}
+VIEWPORT = {"width": 1280, "height": 800}
+TEST_DPR = 0.5
+"""Pages are opened with viser's ``?fixedDpr=0.5``: the 3-D canvas (only) renders at half
+resolution, so the software renderer draws ~3x the frames and Playwright's actionability
+checks, which wait for animation frames, do not crawl. Screenshots that are looked at
+use the full resolution."""
 
 T = TypeVar("T")
 
@@ -155,7 +161,8 @@ def _page_factory(browser: Any) -> Iterator[Callable[..., Any]]:
     contexts: list[Any] = []
 
     def make(**options: Any) -> Any:
-        context = browser.new_context(viewport=VIEWPORT, **options)
+        options.setdefault("viewport", VIEWPORT)
+        context = browser.new_context(**options)
         contexts.append(context)
         return context.new_page()
 
@@ -170,23 +177,31 @@ def new_page(chromium: Any) -> Iterator[Callable[..., Any]]:
     yield from _page_factory(chromium)
 
 
-def open_dashboard(page: Any, url: str, *, timeout_s: float = 30.0) -> Any:
+def open_dashboard(page: Any, url: str, *, timeout_s: float = 30.0, dpr: float | None = TEST_DPR) -> Any:
     """Load ``url`` and wait until the controls are drawn.
 
     The controls only exist once viser's websocket has delivered the GUI (the panel
     title shows the app's label, not "Connected", when the app sets one).
     """
-    page.goto(url)
+    page.goto(url if dpr is None else f"{url}/?fixedDpr={dpr:g}")
     page.locator("label", has_text="Friction kc").first.wait_for(timeout=timeout_s * 1000)
     return page
 
 
 def control_id(page: Any, label: str) -> str:
     """The id of the input a ``<label>`` names (Mantine: ``<label for=ID>``)."""
-    target = page.locator("label", has_text=label).first.get_attribute("for")
+    exact = re.compile(rf"^\s*{re.escape(label)}\s*$")
+    target = page.locator("label").filter(has_text=exact).first.get_attribute("for")
     if not target:
         raise AssertionError(f"no label {label!r} with a for= attribute on the page")
     return target
+
+
+def row_input(page: Any, label: str) -> Any:
+    """The ``<input>`` in the row of ``label`` (viser's text input has no id to point at)."""
+    exact = re.compile(rf"^\s*{re.escape(label)}\s*$")
+    row = page.locator("label").filter(has_text=exact).first.locator("xpath=ancestor::div[.//input][1]")
+    return row.locator("input").first
 
 
 def slider(page: Any, label: str) -> Any:
@@ -228,6 +243,20 @@ def poll(check: Callable[[], T | None], *, timeout_s: float, interval_s: float =
             return last
         time.sleep(interval_s)
     raise AssertionError(f"timed out after {timeout_s:g} s waiting for {what} (last: {last!r})")
+
+
+def pixels(png: bytes) -> Any:
+    """The RGB pixels of a PNG as an (h, w, 3) uint8 array."""
+    import numpy as np
+    from PIL import Image
+
+    return np.asarray(Image.open(io.BytesIO(png)).convert("RGB"))
+
+
+def scene_clip(page: Any) -> dict[str, float]:
+    """The part of the viewport where the 3-D view shows, between the docked panels."""
+    size = page.viewport_size
+    return {"x": 580, "y": 60, "width": size["width"] - 580 - 440, "height": size["height"] - 120}
 
 
 def pixel_variance(png: bytes) -> float:

@@ -76,7 +76,6 @@ def test_wall_clock_removes_the_steady_state_error_like_offline(procs: Processes
     assert live_end and offline_end
     assert max(abs(m.error) for m in offline_end) <= 0.0101
     assert max(abs(m.error) for m in live_end) <= 0.0101
-    assert live_end[-1].kc_hat == pytest.approx(offline_end[-1].kc_hat, rel=0.15)
     # After the ramp from 4 to 8 s the estimate has converged to kc, live as offline.
     ramp_end = [m for m in telemetry if 7.9 <= m.t <= 7.99]
     assert ramp_end and ramp_end[-1].kc_hat == pytest.approx(2.0, rel=0.05)

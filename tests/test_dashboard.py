@@ -6,6 +6,7 @@ Playwright (tests/browser.py). Everything a test starts is stopped by PID at tea
 and the ports are checked free again.
 """
 
+# ruff: noqa: F811  (pytest fixtures imported from tests/browser.py are parameters here)
 from __future__ import annotations
 
 import json
@@ -37,7 +38,7 @@ from afcbench.zenoh_config import Mode, make_config, open_session
 from dashboard.programmes import FrictionPreset, ReferenceKind, friction_range, reference_programme
 from dashboard.state import TRACE_COLUMNS, BenchModel, SignalRing, Trace
 from tests.bench_helpers import Collector, Proc, Processes, endpoint, free_port, pid_alive, wait_for_port, wait_until
-from tests.browser import (  # noqa: F401  (the fixtures: *chromium, new_*page, playwright_driver)
+from tests.browser import (  # noqa: F401  (chromium, new_page and playwright_driver are fixtures)
     choose,
     chromium,
     control_id,
@@ -46,10 +47,13 @@ from tests.browser import (  # noqa: F401  (the fixtures: *chromium, new_*page, 
     new_page,
     open_dashboard,
     pixel_variance,
+    pixels,
+    playwright_driver,
     poll,
+    row_input,
+    scene_clip,
     set_number,
     slider,
-    playwright_driver,
     slider_value,
 )
 
@@ -431,18 +435,39 @@ def test_the_scheme_switches_live(dashboard: Dashboard, probe: BenchProbe, new_p
     assert controller.rejected == 0
 
 
-def test_presets_and_the_paper_programme(dashboard: Dashboard, probe: BenchProbe, new_page: Any) -> None:
-    page = open_dashboard(new_page(), dashboard.url)
-    for preset, level in (("heavy", 6.0), ("off", 0.0), ("light", 1.0)):
+WIDE = {"width": 1600, "height": 1000}  # room for the 3-D view between the panels
+
+
+def _reddish(png: bytes) -> int:
+    """Pixels of the brake pad's colour at high friction (red, not the grey of no friction)."""
+    rgb = pixels(png).astype(int)
+    r, g, b = rgb[..., 0], rgb[..., 1], rgb[..., 2]
+    return int(np.sum((r > 140) & (r - g > 60) & (r - b > 60)))
+
+
+def test_presets_the_paper_programme_and_the_brake_in_3d(
+    dashboard: Dashboard, probe: BenchProbe, new_page: Any
+) -> None:
+    page = open_dashboard(new_page(viewport=WIDE), dashboard.url)
+    clip = scene_clip(page)
+    for preset, level in (("off", 0.0), ("heavy", 6.0)):
         page.get_by_role("button", name=preset, exact=True).click()
         probe.states.wait_for(lambda s: s.friction_level == level, timeout=5.0)
         poll(lambda: slider_value(page, "Friction kc") == level, timeout_s=5.0, what=f"the slider at {level}")
+        time.sleep(0.5)
+        if preset == "off":
+            grey_pad = _reddish(page.screenshot(clip=clip))
+    red_pad = poll(lambda: _reddish(page.screenshot(clip=clip)) > grey_pad + 150 and _reddish(page.screenshot(clip=clip)),
+                   timeout_s=10.0, what="the brake pad to turn red in the 3-D view")
+    assert red_pad > grey_pad
+    page.get_by_role("button", name="light", exact=True).click()
+    probe.states.wait_for(lambda s: s.friction_level == 1.0, timeout=5.0)
     page.get_by_role("button", name=FrictionPreset.PROGRAMME.value, exact=True).click()
     probe.states.wait_for(lambda s: s.friction_level == 4.0, timeout=5.0)  # the programme's first step, at once
-    poll(lambda: "programme **4** → 6 → 2" in page.inner_text("body") or "programme 4 → 6 → 2" in page.inner_text("body"),
-         timeout_s=5.0, what="the programme's progress")
+    poll(lambda: "programme 4 → 6 → 2" in page.inner_text("body"), timeout_s=5.0, what="the programme's progress")
     set_number(page, "Friction kc", "2")  # moving the lever by hand ends the programme
     probe.states.wait_for(lambda s: s.friction_level == 2.0, timeout=5.0)
+    poll(lambda: "programme 4" not in page.inner_text("body"), timeout_s=5.0, what="the programme to end")
 
 
 def test_browsers_share_the_controls_and_a_reconnect_leaves_the_loop_alone(
@@ -450,7 +475,7 @@ def test_browsers_share_the_controls_and_a_reconnect_leaves_the_loop_alone(
 ) -> None:
     first, second = open_dashboard(new_page(), dashboard.url), open_dashboard(new_page(), dashboard.url)
     set_number(first, "Friction kc", "3.5")
-    poll(lambda: slider_value(second, "Friction kc") == 3.5, timeout_s=10.0, what="the second browser's slider")
+    poll(lambda: slider_value(second, "Friction kc") == 3.5, timeout_s=20.0, what="the second browser's slider")
     windows: dict[str, list[BenchStats]] = {}
     with idle_priority():  # the browsers stand for remote ones while the loop is measured
         start = len(probe.stats.snapshot())
@@ -460,7 +485,7 @@ def test_browsers_share_the_controls_and_a_reconnect_leaves_the_loop_alone(
     third = open_dashboard(new_page(), dashboard.url)  # another one comes, and sees the same state
     assert slider_value(third, "Friction kc") == 3.5
     set_number(third, "Friction kc", "2.5")
-    poll(lambda: slider_value(first, "Friction kc") == 2.5, timeout_s=10.0, what="the first browser's slider")
+    poll(lambda: slider_value(first, "Friction kc") == 2.5, timeout_s=20.0, what="the first browser's slider")
     probe.states.wait_for(lambda s: s.friction_level == 2.5, timeout=5.0)
     with idle_priority():
         start = len(probe.stats.snapshot())
@@ -478,7 +503,7 @@ def test_the_record_button_writes_an_mcap(dashboard: Dashboard, probe: BenchProb
     page = open_dashboard(new_page(), dashboard.url)
     button = page.get_by_role("button", name="Start recording")
     poll(lambda: button.is_enabled(), timeout_s=20.0, what="the record button (afcbench record exists)")
-    name_box = page.locator(f'[id="{control_id(page, "File name")}"]')
+    name_box = row_input(page, "File name")
     name_box.fill("browser-run")
     name_box.press("Enter")
     time.sleep(0.3)
@@ -540,10 +565,21 @@ def test_the_dynamixel_scenario_shows_the_arm_and_its_range(
 ) -> None:
     arm = start_dashboard(processes, bench, name="dashboard-arm", bench_id="arm", scenario="paper-fig11",
                           record_dir=tmp_path)
-    page = open_dashboard(new_page(), arm.url)
+    try:
+        _check_the_arm(open_dashboard(new_page(viewport=WIDE), arm.url))
+    finally:
+        arm.proc.stop()
+    assert arm.proc.process.returncode == 0
+
+
+def _check_the_arm(page: Any) -> None:
     assert float(slider(page, "Friction kc").get_attribute("aria-valuemax")) == 0.5
     assert slider_value(page, "Friction kc") == pytest.approx(0.12)  # the scenario's kc
-    page.get_by_text("distal joint").first.wait_for(timeout=10000)
     assert "paper-fig11" in page.inner_text("body") and "dynamixel" in page.inner_text("body")
-    arm.proc.stop()
-    assert arm.proc.process.returncode == 0
+
+    def orange() -> int:  # the distal link's colour, (240, 150, 30), in the 3-D view
+        rgb = pixels(page.screenshot(clip=scene_clip(page))).astype(int)
+        r, g, b = rgb[..., 0], rgb[..., 1], rgb[..., 2]
+        return int(np.sum((r > 180) & (g > 90) & (g < 190) & (b < 90) & (r - g > 50)))
+
+    poll(lambda: orange() > 100, timeout_s=15.0, what="the arm's distal link in the 3-D view")

@@ -112,9 +112,31 @@ def _zenoh_harness(request: pytest.FixtureRequest) -> LinkHarness:
     )
 
 
+def _can_virtual_harness(request: pytest.FixtureRequest) -> LinkHarness:
+    """Both CAN ends on a real python-can virtual bus of this test alone.
+
+    CAN carries frames, not JSON: a foreign JSON payload is handed to the link's validation
+    entry point, the one its decoded frames take (``_receive_payload`` via
+    ``_receive_fields``). Faulty *frames* (unknown ids, DLC, error and remote frames) are
+    put on the real bus in tests/test_can_link.py.
+    """
+    from afcbench.link.can import CanBusConfig, CanControllerLink, CanPlantLink
+
+    config = CanBusConfig.of("virtual", f"contract-{request.node.name}")
+    plant, controller = CanPlantLink(config), CanControllerLink(config)
+    return LinkHarness(
+        plant=plant,
+        controller=controller,
+        inject_command=plant._receive_payload,
+        inject_state=controller._receive_payload,
+        timeout_s=5.0,
+    )
+
+
 BACKENDS: dict[str, Callable[[pytest.FixtureRequest], LinkHarness]] = {
     "memory": _memory_harness,
     "zenoh": _zenoh_harness,
+    "can-virtual": _can_virtual_harness,
 }
 
 

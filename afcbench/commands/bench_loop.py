@@ -1,23 +1,95 @@
-"""``afcbench bench loop``: the live bench's timing, with real processes over a real link."""
+"""``afcbench bench loop``: the live bench's timing, with real processes over a real link.
+
+With ``--transport can --can-interface udp_multicast`` the benchmark never runs in the
+host's network namespace: it creates a temporary namespace (``ip netns add``, ``lo`` up
+with multicast on and the route ``239.0.0.0/8 dev lo``; needs root), runs itself inside
+it, and deletes it afterwards — unless it already runs inside a named namespace.
+``--baseline`` measures the Zenoh link the same way right after, in the same namespace,
+and reports both beside the load average.
+"""
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import os
+import subprocess
+import sys
 import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
+from afcbench.errors import TransportError
+from afcbench.link.factory import Transport, add_link_arguments, link_arguments
+
 __all__ = ["add_parser", "bench_loop"]
+
+_TARGETS = {
+    Transport.ZENOH: {"400 Hz": "no miss in 60 s, p99 <= 500 us", "1 kHz": "misses <= 0.1 %, p99 <= 500 us",
+                      "lockstep": ">= 3000 steps/s"},
+    Transport.CAN: {"1 kHz": "misses <= 0.1 %, p99 <= 250 us", "lockstep": ">= 10000 steps/s"},
+}
+_NAMESPACE_SETUP = (("link", "set", "lo", "up"), ("link", "set", "lo", "multicast", "on"),
+                    ("route", "add", "239.0.0.0/8", "dev", "lo"))
 
 
 def bench_loop(args: argparse.Namespace) -> dict[str, Any]:
     """The real bench (router, controller, emulator as processes) for a while; its figures."""
+    from afcbench.link.can import network_namespace_name
+
+    multicast = Transport(args.transport) is Transport.CAN and args.can_interface == "udp_multicast"
+    if multicast and network_namespace_name() is None:
+        return _in_own_namespace(args)
+    result = _measure(args, link_words=link_arguments(args))
+    if args.baseline and Transport(args.transport) is not Transport.ZENOH:
+        result["zenoh_baseline"] = _measure(args, link_words=["--transport", Transport.ZENOH.value])
+    result["network_namespace"] = network_namespace_name()
+    result["cpus"] = os.cpu_count()
+    result["load_average"] = [round(x, 2) for x in os.getloadavg()]
+    return result
+
+
+def _ip(*words: str) -> None:
+    done = subprocess.run(["ip", *words], capture_output=True, text=True, timeout=30)
+    if done.returncode != 0:
+        raise TransportError(f"ip {' '.join(words)}: {done.stderr.strip() or f'exit code {done.returncode}'}")
+
+
+@contextlib.contextmanager
+def _multicast_namespace() -> Iterator[str]:
+    """A temporary network namespace with multicast on its loopback only; deleted on exit."""
+    if os.geteuid() != 0:
+        raise TransportError("bench loop --can-interface udp_multicast runs the bench in a network namespace of "
+                             "its own and creating one needs root (ip netns add); it never runs udp_multicast "
+                             "in the default namespace")
+    name = f"afcbench-loop-{os.getpid()}"
+    _ip("netns", "add", name)
+    try:
+        for words in _NAMESPACE_SETUP:
+            _ip("-n", name, *words)
+        yield name
+    finally:
+        _ip("netns", "delete", name)
+
+
+def _in_own_namespace(args: argparse.Namespace) -> dict[str, Any]:
+    argv = ["bench", "loop", "--rate", repr(args.rate), "--duration", repr(args.duration), "--clock", args.clock,
+            "--scenario", args.scenario, *link_arguments(args), *(["--baseline"] if args.baseline else [])]
+    with _multicast_namespace() as name:
+        done = subprocess.run(["ip", "netns", "exec", name, sys.executable, "-m", "afcbench.cli", *argv],
+                              capture_output=True, text=True, timeout=3 * args.duration + 180)
+    if done.returncode != 0:
+        raise TransportError(f"the benchmark inside namespace {name} failed: {done.stderr.strip()[-2000:]}")
+    result: dict[str, Any] = json.loads(done.stdout)
+    result["network_namespace"] = f"{name} (temporary, deleted)"
+    return result
+
+
+def _measure(args: argparse.Namespace, *, link_words: list[str]) -> dict[str, Any]:
     import socket
-    import subprocess
-    import sys
 
     from afcbench.launcher import wait_for_tcp
 
@@ -30,20 +102,20 @@ def bench_loop(args: argparse.Namespace) -> dict[str, Any]:
     # Lockstep runs as fast as it can: a long scenario, stopped after --duration wall seconds.
     overrides = ["--set", f"controller.Ts={Ts!r}", "--set", f"duration={1e6 if lockstep else args.duration + 5}"]
     scenario = [args.scenario, *overrides]
-    common = ["--bench", "benchloop", "--connect", endpoint, "-q"]
+    common = ["--bench", "benchloop", "--connect", endpoint, *link_words]
 
     def cli(*words: str) -> list[str]:
-        return [sys.executable, "-m", "afcbench.cli", *words]
+        return [sys.executable, "-m", "afcbench.cli", "-q", *words]
 
     with tempfile.TemporaryDirectory() as tmp:
         emulator_json = Path(tmp) / "emulator.json"
         controller_json = Path(tmp) / "controller.json"
-        processes = [subprocess.Popen(cli("-q", "router", "--listen", endpoint))]
+        processes = [subprocess.Popen(cli("router", "--listen", endpoint))]
         try:
             wait_for_tcp(endpoint, timeout_s=10.0)
-            processes.append(subprocess.Popen(cli("-q", "controller", *scenario, *common[:4], "--stats-json", str(controller_json))))
+            processes.append(subprocess.Popen(cli("controller", *scenario, *common, "--stats-json", str(controller_json))))
             time.sleep(0.5)
-            emulator = subprocess.Popen(cli("-q", "emulator", *scenario, *common[:4], "--clock", args.clock,
+            emulator = subprocess.Popen(cli("emulator", *scenario, *common, "--clock", args.clock,
                                             "--duration", str(args.duration), "--stats-json", str(emulator_json)))
             processes.append(emulator)
             emulator.wait(args.duration + 60)
@@ -52,11 +124,15 @@ def bench_loop(args: argparse.Namespace) -> dict[str, Any]:
                 if process.poll() is None:
                     process.terminate()
                     process.wait(10)
+        if not emulator_json.exists():
+            raise TransportError(f"the emulator wrote no figures (exit code {emulator.returncode})")
         emulator_totals = json.loads(emulator_json.read_text())
         controller_totals = json.loads(controller_json.read_text()) if controller_json.exists() else {}
+    transport = Transport(link_words[1])
     return {
         "benchmark": "loop",
-        "transport": args.transport,
+        "transport": transport.value,
+        "link": " ".join(link_words),
         "clock": args.clock,
         "rate_hz_requested": None if lockstep else args.rate,
         "duration_s": args.duration,
@@ -69,12 +145,11 @@ def bench_loop(args: argparse.Namespace) -> dict[str, Any]:
         "deadline_misses": emulator_totals["deadline_misses"],
         "deadline_miss_ratio": emulator_totals["miss_ratio"],
         "watchdog_faults": emulator_totals["watchdog_faults"],
+        "rejected": emulator_totals["rejected"],
         "controller_compute_p50_us": controller_totals.get("latency_p50_us"),
         "controller_compute_p99_us": controller_totals.get("latency_p99_us"),
-        "targets": {"400 Hz": "no miss in 60 s, p99 <= 500 us", "1 kHz": "misses <= 0.1 %, p99 <= 500 us",
-                    "lockstep": ">= 3000 steps/s"},
+        "targets": _TARGETS[transport],
     }
-
 
 
 def add_parser(benches: Any, *, run: Callable[[argparse.Namespace], int]) -> None:
@@ -82,6 +157,8 @@ def add_parser(benches: Any, *, run: Callable[[argparse.Namespace], int]) -> Non
     loop.add_argument("--rate", type=float, default=400.0, metavar="HZ", help="sample rate (default 400, the paper's)")
     loop.add_argument("--duration", type=float, default=10.0, metavar="S", help="wall seconds measured (default 10)")
     loop.add_argument("--clock", choices=["wall", "lockstep"], default="wall")
-    loop.add_argument("--transport", choices=["zenoh"], default="zenoh")
+    add_link_arguments(loop)
+    loop.add_argument("--baseline", action="store_true",
+                      help="with --transport can: also measure the Zenoh link the same way, right after")
     loop.add_argument("--scenario", default="servo-bench", help="scenario run by the bench (default servo-bench)")
     loop.set_defaults(func=run, bench_func=bench_loop)

@@ -94,7 +94,8 @@ def format_status(endpoints: Iterable[str], benches: Mapping[str, list[str]], *,
     lines = [f"{where}: {len(benches)} bench{'es' if len(benches) != 1 else ''} alive"]
     width = max(len(name) for name in benches)
     for name, roles in benches.items():
-        missing = [role for role in _LOOP_ROLES if role not in roles]
+        # A router alone (router@lab) is not a bench missing its loop.
+        missing = [role for role in _LOOP_ROLES if role not in roles] if set(roles) - {"router"} else []
         note = f"   (no {' or '.join(missing)})" if missing else ""
         lines.append(f"  {name:<{width}}  {', '.join(roles)}{note}")
     return "\n".join(lines)

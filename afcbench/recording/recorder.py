@@ -51,6 +51,7 @@ RECORDED_KEYS: tuple[Key, ...] = tuple(Key)
 _DRAIN_BATCH = 5_000
 _IDLE_WAIT_S = 0.005
 _UNDECLARE_SETTLE_S = 0.05
+_UNDECLARE_TIMEOUT_S = 3.0
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -158,6 +159,25 @@ class _Intake:
     def counts(self) -> tuple[Counter[str], Counter[str]]:
         with self._lock:
             return Counter(self.dropped), Counter(self.not_put)
+
+
+def _undeclare(entities: list[Any]) -> None:
+    """Undeclare zenoh entities from a helper thread, waiting at most a few seconds: the
+    file is finished next, even if zenoh is slow to let go."""
+
+    def undeclare_all() -> None:
+        for entity in entities:
+            try:
+                entity.undeclare()
+            except zenoh.ZError as err:  # the session may be gone already
+                logger.debug("undeclare %s: %s", entity, err)
+
+    helper = threading.Thread(target=undeclare_all, name="recorder-undeclare", daemon=True)
+    helper.start()
+    helper.join(_UNDECLARE_TIMEOUT_S)
+    if helper.is_alive():
+        logger.warning("zenoh did not undeclare the recorder's subscribers within %g s; "
+                       "finishing the file anyway", _UNDECLARE_TIMEOUT_S)
 
 
 class Recorder:
@@ -329,20 +349,12 @@ class Recorder:
         except OSError as err:  # a full disk, a removed folder
             raise RecordingError(f"cannot write {files.writer.path}: {err}") from err
         finally:
-            for subscriber in subscribers:
-                try:
-                    subscriber.undeclare()
-                except zenoh.ZError as err:  # the session may be gone already
-                    logger.debug("undeclare: %s", err)
-            if token is not None:
-                try:
-                    token.undeclare()
-                except zenoh.ZError as err:
-                    logger.debug("undeclare token: %s", err)
+            _undeclare([*subscribers, *([token] if token is not None else [])])
             time.sleep(_UNDECLARE_SETTLE_S)  # a callback running at undeclare time finishes
             try:
-                while self._drain(sink, _DRAIN_BATCH):
-                    pass
+                for _batch in range(self.options.queue_capacity // _DRAIN_BATCH + 2):  # bounded
+                    if not self._drain(sink, _DRAIN_BATCH):
+                        break
             finally:
                 self._closing = True
                 files.close()
