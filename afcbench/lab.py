@@ -50,6 +50,8 @@ from typing import Any
 
 from afcbench.errors import AfcbenchError
 from afcbench.keys import DEFAULT_BENCH, validate_bench_id
+from afcbench.launcher import Child, LaunchError, _cli, _tcp_address, wait_for_tcp
+from afcbench.node import stop_on_signals
 from afcbench.zenoh_config import ZenohConfigError, validate_endpoint
 
 __all__ = ["Lab", "LabError", "LabProcess", "Role", "load_lab", "plan_host", "run_lab"]
@@ -187,14 +189,15 @@ def load_lab(path: str | Path) -> Lab:
             raise LabError(f"lab file {path}: two {process.role.value} processes on host {process.host!r}")
         seen.add((process.host, process.role))
     bench = data.get("bench", DEFAULT_BENCH)
+    if not isinstance(bench, str):
+        raise LabError(f"lab file {path}: bench must be a string, got {bench!r}")
     try:
-        bench = validate_bench_id(bench) if isinstance(bench, str) else validate_bench_id(repr(bench))
+        validate_bench_id(bench)
     except ValueError as err:
         raise LabError(f"lab file {path}: bench: {err}") from err
     scenario = data.get("scenario")
-    if scenario is not None:
-        if not isinstance(scenario, str) or not scenario:
-            raise LabError(f"lab file {path}: scenario must be a file or a built-in name, got {scenario!r}")
+    if scenario is not None and (not isinstance(scenario, str) or not scenario):
+        raise LabError(f"lab file {path}: scenario must be a file or a built-in name, got {scenario!r}")
     return Lab(
         path=path,
         bench=bench,
@@ -224,10 +227,8 @@ def _command(lab: Lab, process: LabProcess, *, scenario: str | None, overrides: 
 
 
 def plan_host(lab: Lab, host: str, *, scenario: str | None = None, overrides: tuple[str, ...] = (),
-              headless: bool = False, quiet: bool = False) -> list[Any]:
-    """The :class:`afcbench.launcher.Child` processes ``host`` runs, in start order."""
-    from afcbench.launcher import Child, _cli
-
+              headless: bool = False, quiet: bool = False) -> list[Child]:
+    """The processes ``host`` runs, in start order (not started yet)."""
     processes = [p for p in lab.on_host(host) if not (headless and p.role is Role.DASHBOARD)]
     if not processes:
         raise LabError(f"{lab.path}: no process runs on host {host!r} (hosts: {', '.join(lab.hosts)}); "
@@ -245,8 +246,6 @@ def plan_host(lab: Lab, host: str, *, scenario: str | None = None, overrides: tu
 
 
 def _tcp_reachable(endpoint: str) -> bool:
-    from afcbench.launcher import _tcp_address
-
     try:
         with socket.create_connection(_tcp_address(endpoint), timeout=0.5):
             return True
@@ -264,17 +263,12 @@ def _wait_for_router(endpoints: list[str], *, stop: threading.Event, timeout_s: 
         if any(_tcp_reachable(e) for e in reachable):
             return
         if time.monotonic() > deadline:
-            from afcbench.launcher import LaunchError
-
             raise LaunchError(f"no router answers at {', '.join(reachable)} after {timeout_s:.0f} s")
         stop.wait(0.2)
 
 
 def run_lab(args: argparse.Namespace) -> int:
     """``afcbench up --config LAB.toml``: start this host's processes, supervise, stop them."""
-    from afcbench.launcher import LaunchError, wait_for_tcp
-    from afcbench.node import stop_on_signals
-
     if args.connect is not None or args.record is not None or args.bench != DEFAULT_BENCH:
         raise LabError("with --config the lab file names the bench, the endpoints and the recorder: "
                        "drop --bench/--connect/--record")
@@ -285,7 +279,7 @@ def run_lab(args: argparse.Namespace) -> int:
     processes = {p.role.value: p for p in lab.on_host(host)}
     explicit = bool(args.scenario or lab.scenario)
     stop = threading.Event()
-    started: list[Any] = []
+    started: list[Child] = []
     exit_code = 0
     with stop_on_signals(stop):
         try:
@@ -313,7 +307,7 @@ def run_lab(args: argparse.Namespace) -> int:
     return exit_code
 
 
-def _supervise(children: list[Any], *, stop: threading.Event, duration: float | None, explicit: bool) -> int:
+def _supervise(children: list[Child], *, stop: threading.Event, duration: float | None, explicit: bool) -> int:
     """Wait for a stop, the deadline or a child's exit; the exit code ``up`` returns."""
     deadline = None if duration is None else time.monotonic() + duration
     while not stop.is_set():

@@ -305,9 +305,10 @@ class Controls:
         if recording:
             size = self._recorder.size_bytes
             text = f"● recording `{self._recorder.path}` — {_human_size(size)}"
+        elif self._recorder.available is None:
+            text = f"_{state}_"
         elif not available:
-            text = f"_{state}_ — start one from a shell: `afcbench record --bench {self._recorder.bench} --out F.mcap`" \
-                if self._recorder.available is False else f"_{state}_"
+            text = f"_{state}_ — start one from a shell: `afcbench record --bench {self._recorder.bench} --out F.mcap`"
         else:
             last = self._recorder.path
             text = "idle" + (f" — last: `{last}` ({_human_size(self._recorder.size_bytes)})" if last else "")
@@ -329,8 +330,11 @@ def _assign(handle: Any, name: str, value: Any) -> None:
 def _human_size(size: int | None) -> str:
     if size is None:
         return "no file yet"
-    for unit in ("B", "KiB", "MiB", "GiB"):
-        if size < 1024 or unit == "GiB":
-            return f"{size:.0f} {unit}" if unit == "B" else f"{size:.1f} {unit}"
-        size /= 1024  # type: ignore[assignment]
-    return f"{size} B"
+    if size < 1024:
+        return f"{size} B"
+    value = float(size)
+    for unit in ("KiB", "MiB", "GiB"):
+        value /= 1024.0
+        if value < 1024.0 or unit == "GiB":
+            break
+    return f"{value:.1f} {unit}"

@@ -52,7 +52,9 @@ class Plots:
     def __init__(self, server: viser.ViserServer, *, input_unit: str, max_points: int = 400) -> None:
         self.max_points = max_points
         gui = server.gui
-        empty = np.zeros(0)
+        # A chart created with no points never draws the data it is given later (viser
+        # 1.1 / uPlot): start each with two placeholder points, replaced by the first frame.
+        empty = np.array([0.0, 1.0])
         common = {"scales": _NO_TIME, "height": _PLOT_HEIGHT, "legend": {"show": True}}
         self.position = gui.add_uplot(
             (empty, empty, empty),
@@ -92,9 +94,10 @@ class Plots:
         """Chart updates sent (the refresh-rate readout counts these)."""
 
     def update(self, trace: Trace, model: BenchModel) -> None:
-        """Send the window ``trace`` (and the stats history) if anything changed."""
+        """Send the window ``trace`` (and the stats history) if anything changed; an empty
+        trace leaves the charts as they are."""
         newest = float(trace.t[-1]) if len(trace) else None
-        if newest != self._last_t:
+        if newest is not None and newest != self._last_t:  # (an empty update would blank a chart)
             self._last_t = newest
             view = trace.decimated(self.max_points)
             self.position.data = (view.t, view.reference, view.position)

@@ -222,7 +222,9 @@ class BenchModel:
                 # samples published since the last one we saw (the ring kept only the newest)
                 self.state_rate.count += state.seq - previous.seq if previous and state.seq > previous.seq else 1
                 self._state = state
-        kc = self._state.friction_level if self._state is not None else float("nan")
+        # Rows are kept once the plant's friction level is known (kc is a column; a NaN
+        # would blank its chart): telemetry before the first plant/state is not plotted.
+        kc = self._state.friction_level if self._state is not None else None
         read = 0
         while (sample := self._telemetry_subscriber.try_recv()) is not None:
             read += 1
@@ -231,7 +233,7 @@ class BenchModel:
                 continue
             self._telemetry = telemetry
             t = telemetry.t
-            if self._last_kept_t <= t < self._last_kept_t + self._keep_dt:
+            if kc is None or self._last_kept_t <= t < self._last_kept_t + self._keep_dt:
                 continue
             row = (
                 t, telemetry.reference, telemetry.reference - telemetry.error, telemetry.error,

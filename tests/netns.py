@@ -10,7 +10,9 @@ reaches the host's network. Needs root; :func:`skip_unless_netns` skips with the
 from __future__ import annotations
 
 import contextlib
+import socket
 import subprocess
+import sys
 from collections.abc import Iterator
 from pathlib import Path
 
@@ -18,7 +20,7 @@ import pytest
 
 from tests.netns_hosts import NetnsHosts, existing_test_namespaces, netns_unavailable
 
-__all__ = ["MulticastHost", "multicast_host", "skip_unless_netns"]
+__all__ = ["MulticastHost", "groups_here", "joined_groups", "multicast_host", "skip_unless_netns"]
 
 MULTICAST_ROUTE = "239.0.0.0/8"
 
@@ -30,7 +32,7 @@ def skip_unless_netns() -> None:
 
 
 def _ip(namespace: str, *args: str) -> None:
-    result = subprocess.run(["ip", "-n", namespace, *args], capture_output=True, text=True, timeout=20)
+    result = subprocess.run(["ip", "-n", namespace, *args], capture_output=True, text=True, timeout=20, check=False)
     if result.returncode != 0:
         raise RuntimeError(f"ip -n {namespace} {' '.join(args)}: {result.stderr.strip()}")
 
@@ -50,9 +52,55 @@ class MulticastHost:
         _ip(self.namespace, "link", "set", "lo", "multicast", "on")
         _ip(self.namespace, "route", "replace", MULTICAST_ROUTE, "dev", "lo")
 
+    def wait_for_tcp(self, port: int, *, timeout_s: float = 15.0) -> None:
+        """Return once something listens on 127.0.0.1:``port`` inside the namespace."""
+        probe = ("import socket, sys, time\n"
+                 f"end = time.monotonic() + {timeout_s}\n"
+                 "while time.monotonic() < end:\n"
+                 "    try:\n"
+                 f"        socket.create_connection(('127.0.0.1', {port}), 0.2).close(); sys.exit(0)\n"
+                 "    except OSError:\n"
+                 "        time.sleep(0.05)\n"
+                 "sys.exit(1)\n")
+        done = subprocess.run(["ip", "netns", "exec", self.namespace, sys.executable, "-c", probe],
+                              capture_output=True, text=True, timeout=timeout_s + 10, check=False)
+        if done.returncode != 0:
+            raise TimeoutError(f"nothing listens on 127.0.0.1:{port} in {self.namespace} after {timeout_s} s")
+
+    def multicast_groups(self) -> set[str]:
+        """The IPv4 multicast groups joined on lo inside the namespace (from /proc/net/igmp)."""
+        done = subprocess.run(["ip", "netns", "exec", self.namespace, "cat", "/proc/net/igmp"],
+                              capture_output=True, text=True, timeout=20, check=True)
+        return joined_groups(done.stdout)
+
     def bus_down(self) -> None:
-        """Take lo down: the bus (and the namespace's loopback) is gone until :meth:`bus_up`."""
-        _ip(self.namespace, "link", "set", "lo", "down")
+        """Take the bus away until :meth:`bus_up`: no route to the group any more (sends fail
+        with ENETUNREACH, a new bus cannot join the group), while TCP on lo stays up."""
+        _ip(self.namespace, "route", "del", MULTICAST_ROUTE, "dev", "lo")
+
+
+def joined_groups(igmp: str, device: str = "lo") -> set[str]:
+    """The groups of ``device`` in a /proc/net/igmp listing, as dotted addresses."""
+    groups: set[str] = set()
+    current = None
+    for line in igmp.splitlines()[1:]:
+        if not line.startswith((" ", "\t")):
+            fields = line.split()
+            current = fields[1].rstrip(":") if len(fields) > 1 else None
+        elif current == device:
+            group = line.split()[0]
+            groups.add(socket.inet_ntoa(int(group, 16).to_bytes(4, "little")))
+    return groups
+
+
+def groups_here(device: str | None = None) -> set[str]:
+    """The IPv4 multicast groups joined in this process's namespace (any device if None)."""
+    text = Path("/proc/net/igmp").read_text()
+    if device is not None:
+        return joined_groups(text, device)
+    devices = {line.split()[1].rstrip(":") for line in text.splitlines()[1:]
+               if line and not line.startswith((" ", "\t")) and len(line.split()) > 1}
+    return set().union(*(joined_groups(text, d) for d in devices)) if devices else set()
 
 
 @contextlib.contextmanager

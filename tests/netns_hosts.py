@@ -25,12 +25,14 @@ import sys
 import threading
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import IO, Any
+from typing import Any, Self
+
+from tests.bench_helpers import Proc
 
 ROOT = Path(__file__).resolve().parent.parent
-TEST_NETWORK = ipaddress.ip_network("10.213.0.0/16")
+TEST_NETWORK = ipaddress.IPv4Network("10.213.0.0/16")
 """Every address a test puts on a veth lies here, inside the test's own namespaces."""
 
 
@@ -41,15 +43,15 @@ def netns_unavailable() -> str | None:
     if shutil.which("ip") is None:
         return "the ip command (iproute2) is not installed"
     name = f"afcprobe{secrets.token_hex(3)}"
-    made = subprocess.run(["ip", "netns", "add", name], capture_output=True, text=True)
+    made = subprocess.run(["ip", "netns", "add", name], capture_output=True, text=True, check=False)
     if made.returncode != 0:
         return f"ip netns add fails here: {made.stderr.strip()}"
-    subprocess.run(["ip", "netns", "delete", name], capture_output=True)
+    subprocess.run(["ip", "netns", "delete", name], capture_output=True, check=False)
     return None
 
 
 def _ip(*args: str) -> None:
-    result = subprocess.run(["ip", *args], capture_output=True, text=True)
+    result = subprocess.run(["ip", *args], capture_output=True, text=True, check=False, timeout=30)
     if result.returncode != 0:
         raise RuntimeError(f"ip {' '.join(args)}: {result.stderr.strip()}")
 
@@ -62,38 +64,23 @@ class _Link:
     device_b: str
 
 
-@dataclass
-class NetnsProcess:
-    """A process started inside a namespace; its output goes to ``log``."""
+class NetnsProcess(Proc):
+    """A process started inside a namespace (``ip netns exec`` execs it: same PID); its
+    output goes to ``log``. Waits, signals and stops like :class:`tests.bench_helpers.Proc`."""
 
-    host: str
-    name: str
-    process: subprocess.Popen[bytes]
-    log: Path
-    _file: IO[bytes] = field(repr=False)
-
-    @property
-    def pid(self) -> int:
-        return self.process.pid
-
-    def output(self) -> str:
-        self._file.flush()
-        return self.log.read_text(errors="replace")
-
-    def wait(self, timeout: float) -> int:
-        return self.process.wait(timeout)
-
-    def stop(self, timeout: float = 10.0) -> int:
-        """SIGTERM, then SIGKILL after ``timeout``; reaps it and returns the exit code."""
-        if self.process.poll() is None:
-            self.process.send_signal(signal.SIGTERM)
-            try:
-                self.process.wait(timeout)
-            except subprocess.TimeoutExpired:
-                self.process.kill()
-                self.process.wait()
-        self._file.close()
-        return self.process.returncode
+    def __init__(self, host: str, name: str, argv: Sequence[str], *, namespace: str, log_dir: Path,
+                 cwd: Path | None) -> None:
+        # Not Proc.__init__, which starts afcbench on this host.
+        self.host = host
+        self.name = name
+        self.log = log_dir / f"{host}-{name}.log"
+        env = dict(os.environ)
+        env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(ROOT), env.get("PYTHONPATH")]))
+        self._file = self.log.open("wb")
+        self.process = subprocess.Popen(
+            ["ip", "netns", "exec", namespace, *argv],
+            stdout=self._file, stderr=subprocess.STDOUT, env=env, cwd=cwd, start_new_session=True,
+        )
 
 
 class NetnsHosts:
@@ -106,7 +93,7 @@ class NetnsHosts:
         self._links: list[_Link] = []
         self.processes: list[NetnsProcess] = []
 
-    def __enter__(self) -> NetnsHosts:
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, *_exc: object) -> None:
@@ -124,7 +111,8 @@ class NetnsHosts:
         """A veth pair between hosts ``a`` and ``b``, with ``address_a`` / ``address_b``
         (CIDR, inside :data:`TEST_NETWORK`) on its two ends."""
         for address in (address_a, address_b):
-            if not ipaddress.ip_interface(address).network.subnet_of(TEST_NETWORK):
+            network = ipaddress.ip_interface(address).network
+            if not (isinstance(network, ipaddress.IPv4Network) and network.subnet_of(TEST_NETWORK)):
                 raise ValueError(f"{address} is outside the test network {TEST_NETWORK}")
         index = len(self._links)
         device_a, device_b = f"v{self._tag}{index}a", f"v{self._tag}{index}b"
@@ -146,16 +134,8 @@ class NetnsHosts:
         raise KeyError(f"no link between {a} and {b}")
 
     def run(self, host: str, name: str, argv: Sequence[str], *, cwd: Path | None = None) -> NetnsProcess:
-        """Start ``argv`` inside ``host``'s namespace (``ip netns exec`` execs it: same PID)."""
-        env = dict(os.environ)
-        env["PYTHONPATH"] = os.pathsep.join(filter(None, [str(ROOT), env.get("PYTHONPATH")]))
-        log = self.log_dir / f"{host}-{name}.log"
-        handle = log.open("wb")
-        process = subprocess.Popen(
-            ["ip", "netns", "exec", self.namespaces[host], *argv],
-            stdout=handle, stderr=subprocess.STDOUT, env=env, cwd=cwd, start_new_session=True,
-        )
-        started = NetnsProcess(host=host, name=name, process=process, log=log, _file=handle)
+        """Start ``argv`` inside ``host``'s namespace."""
+        started = NetnsProcess(host, name, argv, namespace=self.namespaces[host], log_dir=self.log_dir, cwd=cwd)
         self.processes.append(started)
         return started
 
@@ -183,7 +163,7 @@ class NetnsHosts:
 
 def existing_test_namespaces() -> list[str]:
     """Every network namespace present now (a teardown check)."""
-    listing = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True).stdout
+    listing = subprocess.run(["ip", "netns", "list"], capture_output=True, text=True, check=True).stdout
     return [line.split()[0] for line in listing.splitlines() if line.strip()]
 
 
@@ -204,11 +184,12 @@ def read_samples(path: Path) -> list[dict[str, Any]]:
 
 
 def wait_for_sample(path: Path, predicate: Callable[[dict[str, Any]], bool], *, timeout: float,
-                    what: str) -> dict[str, Any]:
-    """The first sample in ``path`` matching ``predicate``, polling until ``timeout``."""
+                    what: str, after: int = 0) -> dict[str, Any]:
+    """The first sample in ``path`` matching ``predicate``, polling until ``timeout``;
+    with ``after``, only the samples written after the first ``after`` ones."""
     deadline = time.monotonic() + timeout
     while True:
-        for sample in read_samples(path):
+        for sample in read_samples(path)[after:]:
             if predicate(sample):
                 return sample
         if time.monotonic() > deadline:

@@ -42,7 +42,13 @@ from afcbench.link.can_codec import (
 )
 from afcbench.link.can_log import write_can_log
 from afcbench.link.can_tap import CanTap, to_can_frame
-from afcbench.link.factory import add_link_arguments, can_bus_config, link_arguments, open_plant_link
+from afcbench.link.factory import (
+    add_link_arguments,
+    can_bus_config,
+    check_link_arguments,
+    link_arguments,
+    open_plant_link,
+)
 from afcbench.messages import CanFrame, PlantCommand, PlantState
 from afcbench.scenario import load_scenario
 from afcbench.simulate import simulate_run
@@ -97,8 +103,8 @@ def frame(frame_id: int, data: bytes, **flags: bool) -> can.Message:
 
 
 def state(seq: int, **changes: float | bool) -> PlantState:
-    fields = dict(t=seq * 0.0025, position=1.5, velocity=-0.25, friction_level=2.0, friction_force=-2.0,
-                  stuck=False, seq=seq)
+    fields = {"t": seq * 0.0025, "position": 1.5, "velocity": -0.25, "friction_level": 2.0,
+              "friction_force": -2.0, "stuck": False, "seq": seq}
     return PlantState(**{**fields, **changes})
 
 
@@ -273,7 +279,7 @@ def test_a_dbc_that_does_not_fit_is_a_clear_error() -> None:
 # -- the link on a virtual bus ------------------------------------------------------------------
 
 
-def test_state_and_command_travel_as_frames_of_the_dbc(pair) -> None:  # noqa: ANN001
+def test_state_and_command_travel_as_frames_of_the_dbc(pair) -> None:
     plant, controller, foreign = pair
     plant.publish_state(state(9))
     got = [foreign.recv(2.0) for _ in STATE_FRAMES]
@@ -287,7 +293,7 @@ def test_state_and_command_travel_as_frames_of_the_dbc(pair) -> None:  # noqa: A
     assert plant.poll_command(2.0) == PlantCommand(t=0.0225, u=-1.25, seq=9)
 
 
-def test_bad_frames_are_counted_by_kind_and_nothing_reaches_the_consumer(pair) -> None:  # noqa: ANN001
+def test_bad_frames_are_counted_by_kind_and_nothing_reaches_the_consumer(pair) -> None:
     plant, _controller, foreign = pair
     delivered: list[PlantCommand] = []
     plant.set_listener(delivered.append)
@@ -314,7 +320,7 @@ def test_bad_frames_are_counted_by_kind_and_nothing_reaches_the_consumer(pair) -
     assert delivered == [PlantCommand(t=0.5, u=1.0, seq=4)]
 
 
-def test_own_frames_are_echoes_not_faults(pair) -> None:  # noqa: ANN001
+def test_own_frames_are_echoes_not_faults(pair) -> None:
     """udp_multicast hands a process its own frames back: an end ignores its own identifiers."""
     plant, _controller, foreign = pair
     for frame_id, data in CODEC.encode_state(state(1)):
@@ -323,7 +329,7 @@ def test_own_frames_are_echoes_not_faults(pair) -> None:  # noqa: ANN001
     assert plant.counters().rejected_total == 0 and plant.poll_command(0) is None
 
 
-def test_out_of_range_command_saturates_and_is_counted(pair) -> None:  # noqa: ANN001
+def test_out_of_range_command_saturates_and_is_counted(pair) -> None:
     plant, controller, _ = pair
     controller.publish_command(PlantCommand(t=0.0, u=1e4, seq=0))
     assert plant.poll_command(2.0) == PlantCommand(t=0.0, u=2147.483647, seq=0)
@@ -386,9 +392,9 @@ def test_a_lost_bus_trips_the_emulator_watchdog_until_it_is_back() -> None:
     config, interface = channel(), FlakyInterface()
     plant, controller = CanPlantLink(config), CanControllerLink(config, opener=interface, backoff_s=(0.01, 0.05))
     stats: list = []
-    emulator = Emulator(scenario, link=plant, friction_puts=lambda: [], publish_stats=stats.append,
+    emulator = Emulator(scenario, link=plant, friction_puts=list, publish_stats=stats.append,
                         options=EmulatorOptions(watchdog_s=0.05, stats_period_s=0.2))
-    loop = ControlLoop(scenario, link=controller, puts=lambda: [], publish_telemetry=lambda _m: None,
+    loop = ControlLoop(scenario, link=controller, puts=list, publish_telemetry=lambda _m: None,
                        publish_stats=stats.append, reactive=True)
     stop = threading.Event()
     threads = [threading.Thread(target=part.run, args=(stop,), daemon=True) for part in (loop, emulator)]
@@ -425,12 +431,12 @@ def test_closed_loop_lockstep_over_can_matches_simulate_within_the_resolution() 
     plant, controller = CanPlantLink(config), CanControllerLink(config)
     telemetry: list = []
     stop = threading.Event()
-    loop = ControlLoop(scenario, link=controller, puts=lambda: [], publish_telemetry=telemetry.append,
+    loop = ControlLoop(scenario, link=controller, puts=list, publish_telemetry=telemetry.append,
                        publish_stats=lambda _s: None, reactive=True)
     thread = threading.Thread(target=loop.run, args=(stop,), daemon=True)
     thread.start()
     try:
-        emulator = Emulator(scenario, link=plant, friction_puts=lambda: [], publish_stats=lambda _s: None,
+        emulator = Emulator(scenario, link=plant, friction_puts=list, publish_stats=lambda _s: None,
                             options=EmulatorOptions(clock=ClockMode.LOCKSTEP, run_until=scenario.duration,
                                                     reactive=True))
         totals = emulator.run(threading.Event())
@@ -501,6 +507,14 @@ def test_link_options_pass_to_the_other_processes() -> None:
     assert can_bus_config(_args(*words)) == CanBusConfig.of("udp_multicast", "239.1.2.3")
 
 
+def test_up_can_check_the_link_options_before_it_starts_anything() -> None:
+    check_link_arguments(_args())
+    check_link_arguments(_args("--transport", "can", "--can-interface", "socketcan"))
+    if in_default_network_namespace() is not False:
+        with pytest.raises(TransportError, match="refusing"):
+            check_link_arguments(_args("--transport", "can", "--can-interface", "udp_multicast"))
+
+
 def test_a_bench_process_refuses_the_in_process_bus() -> None:
     with pytest.raises(TransportError, match="inside one process only"):
         open_plant_link(_args("--transport", "can", "--can-interface", "virtual"), session=None, bench="b")
@@ -509,13 +523,13 @@ def test_a_bench_process_refuses_the_in_process_bus() -> None:
 # -- the tap and the log export ---------------------------------------------------------------------
 
 
-def test_the_tap_sees_every_frame_and_decodes_the_messages(pair) -> None:  # noqa: ANN001
+def test_the_tap_sees_every_frame_and_decodes_the_messages(pair) -> None:
     plant, controller, foreign = pair
     frames: list[CanFrame] = []
     decoded: list[object] = []
     lock = threading.Lock()
 
-    def keep(target: list) -> Callable:  # noqa: ANN202 - a callback factory
+    def keep(target: list) -> Callable:
         def add(item: object, *_rest: object) -> None:
             with lock:
                 target.append(item)
@@ -549,7 +563,7 @@ def test_can_log_is_read_back_by_python_can(tmp_path: Path, suffix: str) -> None
     back = list(reader)
     assert [(m.arbitration_id, bytes(m.data), m.is_extended_id, m.is_remote_frame) for m in back] == [
         (m.arbitration_id, bytes(m.data), m.is_extended_id, m.is_remote_frame) for m in sent]
-    gaps = [b.timestamp - a.timestamp for a, b in zip(back, back[1:])]
+    gaps = [b.timestamp - a.timestamp for a, b in itertools.pairwise(back)]
     assert gaps == pytest.approx([0.001] * (len(sent) - 1), abs=2e-5)
 
 

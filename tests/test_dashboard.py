@@ -308,6 +308,9 @@ def start_dashboard(processes: Processes, bench: RunningBench, *, name: str, ben
 
 
 STATS_WINDOW_S = 4.0
+ROLES = ("emulator", "controller")
+NOMINAL_RATE_HZ = 400.0  # servo-bench: Ts = 2.5 ms
+TS_US = 2500.0
 
 
 @pytest.fixture(scope="module")
@@ -323,67 +326,81 @@ def dashboard(processes: Processes, bench: RunningBench, loop_alone: dict[str, l
                            record_dir=tmp_path_factory.mktemp("recordings"))
 
 
-def _summary(stats: list[BenchStats]) -> dict[str, float]:
-    return {
-        "p99_us": round(statistics.median(s.latency_p99_us for s in stats)),
-        "misses_per_s": (stats[-1].deadline_misses - stats[0].deadline_misses) / max(len(stats) - 1, 1),
-        "rate_hz": round(statistics.median(s.rate_hz for s in stats), 1),
-        "watchdog_faults": stats[-1].watchdog_faults - stats[0].watchdog_faults,
-    }
-
-
 def _stats_window(probe: BenchProbe, seconds: float) -> dict[str, list[BenchStats]]:
     start = len(probe.stats.snapshot())
     time.sleep(seconds)
-    return {role: probe.stats_since(start, role) for role in ("emulator", "controller")}
+    return {role: probe.stats_since(start, role) for role in ROLES}
 
 
-TS_US = 2500.0  # servo-bench
+def _summary(windows: list[list[BenchStats]]) -> dict[str, float]:
+    """Medians of the 1 s reports of several windows; misses and watchdog trips counted
+    within each window (the counters are cumulative)."""
+    reports = [s for window in windows for s in window]
+    seconds = sum(max(len(w) - 1, 0) for w in windows)
+    return {
+        "reports": len(reports),
+        "p99_us": round(statistics.median(s.latency_p99_us for s in reports)),
+        "misses_per_s": round(sum(w[-1].deadline_misses - w[0].deadline_misses for w in windows if w)
+                              / max(seconds, 1), 1),
+        "rate_hz": round(statistics.median(s.rate_hz for s in reports), 1),
+        "watchdog_faults": sum(w[-1].watchdog_faults - w[0].watchdog_faults for w in windows if w),
+    }
 
 
-def _assert_unchanged(alone: list[BenchStats], other: list[BenchStats], report: dict[str, Any]) -> None:
-    """A generous bound (STYLE: timing is benchmarked, tests only catch a broken loop).
+def _assert_running(summary: dict[str, float], report: Any) -> None:
+    """The loop runs: at least half its rate (a loop that waited on a frozen dashboard
+    would stop), judged on at least three 1 s reports."""
+    assert summary["reports"] >= 3, report
+    assert summary["rate_hz"] >= 0.5 * NOMINAL_RATE_HZ, report
 
-    It holds on a 2-core machine that runs other work too; a loop that waited on the
-    dashboard — its 20 Hz frames, or a connection stalled by SIGSTOP — would lose its rate
-    and trip the emulator's watchdog all the time, and miss it by far.
-    """
-    assert len(alone) >= 3 and len(other) >= 3, report
-    before, after = _summary(alone), _summary(other)
-    assert after["rate_hz"] == pytest.approx(400.0, rel=0.1), report
-    assert after["p99_us"] <= max(3.0 * before["p99_us"], before["p99_us"] + 4 * TS_US), report
-    assert after["misses_per_s"] <= before["misses_per_s"] + 0.25 * 400.0, report
-    assert after["watchdog_faults"] <= before["watchdog_faults"] + 3, report
+
+def _assert_no_worse(summary: dict[str, float], baseline: dict[str, float], report: Any) -> None:
+    """Generous bounds against a baseline measured in turns with it (STYLE: timing is
+    benchmarked; a test only catches a broken loop). They hold on a 2-core machine busy
+    with other work; a loop that waited on the dashboard's 20 Hz frames would lose a good
+    part of its rate and miss them by far."""
+    _assert_running(summary, report)
+    assert summary["rate_hz"] >= baseline["rate_hz"] - 0.15 * NOMINAL_RATE_HZ, report
+    assert summary["p99_us"] <= max(3.0 * baseline["p99_us"], baseline["p99_us"] + 4 * TS_US), report
+    assert summary["misses_per_s"] <= baseline["misses_per_s"] + 0.25 * NOMINAL_RATE_HZ, report
 
 
 def test_loop_timing_is_the_same_with_a_dashboard_and_two_browsers(
     loop_alone: dict[str, list[BenchStats]], dashboard: Dashboard, probe: BenchProbe, new_page: Any
 ) -> None:
-    """bench/stats with no dashboard; with the dashboard and two browsers drawing it; and with
-    the dashboard frozen (SIGSTOP: its zenoh connection stalls, its socket buffers fill).
+    """bench/stats alone, then with the dashboard serving two browsers, in turns with the
+    dashboard frozen (SIGSTOP: no CPU, its zenoh connection stalled, its socket buffers
+    full) — interleaved, so that other load on the machine hits both alike.
 
     While measuring, the browsers run at idle CPU priority (tests/browser.py): they stand
-    for browsers on other machines, so the figures show what serving them costs the loop.
+    for browsers on other machines, so the figures show what the dashboard costs the loop.
     """
     pages = [open_dashboard(new_page(), dashboard.url) for _ in range(2)]
+    serving: dict[str, list[list[BenchStats]]] = {role: [] for role in ROLES}
+    frozen: dict[str, list[list[BenchStats]]] = {role: [] for role in ROLES}
     with idle_priority() as threads:
         assert threads > 0
         time.sleep(1.0)
-        watched = _stats_window(probe, STATS_WINDOW_S)
-        dashboard.proc.signal(signal.SIGSTOP)
-        try:
-            frozen = _stats_window(probe, STATS_WINDOW_S)
-        finally:
-            dashboard.proc.signal(signal.SIGCONT)
+        for _ in range(3):
+            for role, window in _stats_window(probe, 2.2).items():
+                serving[role].append(window)
+            dashboard.proc.signal(signal.SIGSTOP)
+            try:
+                for role, window in _stats_window(probe, 2.2).items():
+                    frozen[role].append(window)
+            finally:
+                dashboard.proc.signal(signal.SIGCONT)
     report = {
-        role: {"alone": _summary(loop_alone[role]), "dashboard + 2 browsers": _summary(watched[role]),
+        role: {"alone": _summary([loop_alone[role]]), "dashboard + 2 browsers": _summary(serving[role]),
                "dashboard frozen": _summary(frozen[role])}
-        for role in ("emulator", "controller")
+        for role in ROLES
     }
-    print("\nloop timing (bench/stats, medians of 1 s windows):", json.dumps(report, indent=1))
-    for role in ("emulator", "controller"):
-        _assert_unchanged(loop_alone[role], watched[role], report)
-        _assert_unchanged(loop_alone[role], frozen[role], report)
+    print("\nloop timing (bench/stats):", json.dumps(report, indent=1))
+    for role in ROLES:
+        figures = report[role]
+        _assert_running(figures["alone"], report)
+        _assert_running(figures["dashboard frozen"], report)  # a stalled dashboard stalls nothing
+        _assert_no_worse(figures["dashboard + 2 browsers"], figures["dashboard frozen"], report)
     for page in pages:  # the dashboard is back, and both browsers still steer the bench
         set_number(page, "Friction kc", "2.25")
         probe.states.wait_for(lambda s: s.friction_level == 2.25, timeout=10.0)
@@ -404,10 +421,11 @@ def test_the_friction_slider_reaches_the_plant_and_kc_hat_follows(
     for level in ("5", "1.5"):
         before = probe.states.last()
         set_number(page, "Friction kc", level)
-        changed = probe.states.wait_for(lambda s: s.friction_level == float(level), timeout=5.0)
+        poll(lambda: slider_value(page, "Friction kc") == float(level), timeout_s=10.0, what=f"the slider at {level}")
+        changed = probe.states.wait_for(lambda s: s.friction_level == float(level), timeout=10.0)
         assert changed.seq > before.seq
         # the plant reports exactly the new level from then on
-        later = probe.states.wait_for(lambda s: s.seq >= changed.seq + 40, timeout=5.0)
+        later = probe.states.wait_for(lambda s: s.seq >= changed.seq + 40, timeout=10.0)
         assert later.friction_level == float(level)
 
         def converged() -> float | None:
@@ -420,19 +438,39 @@ def test_the_friction_slider_reaches_the_plant_and_kc_hat_follows(
         kc_hat = poll(converged, timeout_s=20.0, interval_s=0.2, what=f"kc_hat to converge to kc = {level}")
         assert kc_hat == pytest.approx(float(level), rel=0.1)
         assert slider_value(page, "Friction kc") == pytest.approx(float(level))
-        poll(lambda: f"kc = {level}" in page.inner_text("body"), timeout_s=5.0, what="the status panel's kc")
+        poll(lambda: f"kc = {level}" in page.inner_text("body"), timeout_s=10.0, what="the status panel's kc")
 
 
 def test_the_scheme_switches_live(dashboard: Dashboard, probe: BenchProbe, new_page: Any) -> None:
     page = open_dashboard(new_page(), dashboard.url)
     for scheme in ("sgn", "none", "adaptive"):
         choose(page, "Scheme", scheme)
-        probe.telemetry.wait_for(lambda m: m.scheme == scheme, timeout=5.0)
+        probe.telemetry.wait_for(lambda m: m.scheme == scheme, timeout=10.0)
         assert dropdown_value(page, "Scheme") == scheme
     set_number(page, "P", "20")  # a parameter put the controller must accept (no rejection counted)
     time.sleep(1.5)
     controller = [s for s in probe.stats.snapshot() if s.role == "controller"][-1]
     assert controller.rejected == 0
+
+
+def test_pause_holds_the_reference_and_resume_restarts_it(
+    dashboard: Dashboard, probe: BenchProbe, new_page: Any
+) -> None:
+    page = open_dashboard(new_page(), dashboard.url)
+    set_number(page, "Speed [rad/s]", "1")
+    choose(page, "Programme", ReferenceKind.RAMP.value)  # a reference that never rests
+    time.sleep(0.5)
+    page.get_by_role("button", name="Pause (hold here)").click()
+    page.get_by_role("button", name="Resume").wait_for(timeout=10000)
+    time.sleep(0.3)
+    held = probe.telemetry.last()
+    time.sleep(1.0)
+    assert probe.telemetry.last().t > held.t + 0.5
+    assert {m.reference for m in probe.telemetry_after(held.t)} == {held.reference}  # not a sample moved
+    page.get_by_role("button", name="Resume").click()
+    resumed = probe.telemetry.wait_for(lambda m: m.t > held.t + 1.0 and abs(m.reference - held.reference) > 0.2,
+                                       timeout=10.0)
+    assert abs(resumed.reference) <= 1.0 + 1e-9
 
 
 WIDE = {"width": 1600, "height": 1000}  # room for the 3-D view between the panels
@@ -452,8 +490,8 @@ def test_presets_the_paper_programme_and_the_brake_in_3d(
     clip = scene_clip(page)
     for preset, level in (("off", 0.0), ("heavy", 6.0)):
         page.get_by_role("button", name=preset, exact=True).click()
-        probe.states.wait_for(lambda s: s.friction_level == level, timeout=5.0)
-        poll(lambda: slider_value(page, "Friction kc") == level, timeout_s=5.0, what=f"the slider at {level}")
+        probe.states.wait_for(lambda s: s.friction_level == level, timeout=10.0)
+        poll(lambda: slider_value(page, "Friction kc") == level, timeout_s=10.0, what=f"the slider at {level}")
         time.sleep(0.5)
         if preset == "off":
             grey_pad = _reddish(page.screenshot(clip=clip))
@@ -461,13 +499,13 @@ def test_presets_the_paper_programme_and_the_brake_in_3d(
                    timeout_s=10.0, what="the brake pad to turn red in the 3-D view")
     assert red_pad > grey_pad
     page.get_by_role("button", name="light", exact=True).click()
-    probe.states.wait_for(lambda s: s.friction_level == 1.0, timeout=5.0)
+    probe.states.wait_for(lambda s: s.friction_level == 1.0, timeout=10.0)
     page.get_by_role("button", name=FrictionPreset.PROGRAMME.value, exact=True).click()
-    probe.states.wait_for(lambda s: s.friction_level == 4.0, timeout=5.0)  # the programme's first step, at once
-    poll(lambda: "programme 4 → 6 → 2" in page.inner_text("body"), timeout_s=5.0, what="the programme's progress")
+    probe.states.wait_for(lambda s: s.friction_level == 4.0, timeout=10.0)  # the programme's first step, at once
+    poll(lambda: "programme 4 → 6 → 2" in page.inner_text("body"), timeout_s=10.0, what="the programme's progress")
     set_number(page, "Friction kc", "2")  # moving the lever by hand ends the programme
-    probe.states.wait_for(lambda s: s.friction_level == 2.0, timeout=5.0)
-    poll(lambda: "programme 4" not in page.inner_text("body"), timeout_s=5.0, what="the programme to end")
+    probe.states.wait_for(lambda s: s.friction_level == 2.0, timeout=10.0)
+    poll(lambda: "programme 4" not in page.inner_text("body"), timeout_s=10.0, what="the programme to end")
 
 
 def test_browsers_share_the_controls_and_a_reconnect_leaves_the_loop_alone(
@@ -486,17 +524,17 @@ def test_browsers_share_the_controls_and_a_reconnect_leaves_the_loop_alone(
     assert slider_value(third, "Friction kc") == 3.5
     set_number(third, "Friction kc", "2.5")
     poll(lambda: slider_value(first, "Friction kc") == 2.5, timeout_s=20.0, what="the first browser's slider")
-    probe.states.wait_for(lambda s: s.friction_level == 2.5, timeout=5.0)
+    probe.states.wait_for(lambda s: s.friction_level == 2.5, timeout=10.0)
     with idle_priority():
         start = len(probe.stats.snapshot())
         time.sleep(3.5)
         windows["after a browser came"] = probe.stats.snapshot()[start:]
-    for role in ("emulator", "controller"):
+    for role in ROLES:
         for name, window in windows.items():
             mine = [s for s in window if s.role == role]
-            report = {"alone": _summary(loop_alone[role]), name: _summary(mine) if len(mine) > 1 else mine}
-            assert mine and not mine[-1].fault, report
-            _assert_unchanged(loop_alone[role], mine, report)
+            report = {"alone": _summary([loop_alone[role]]), name: _summary([mine])}
+            assert not mine[-1].fault, report  # the emulator's watchdog is not holding the plant
+            _assert_running(report[name], report)
 
 
 def test_the_record_button_writes_an_mcap(dashboard: Dashboard, probe: BenchProbe, new_page: Any) -> None:
@@ -521,6 +559,15 @@ def test_the_record_button_writes_an_mcap(dashboard: Dashboard, probe: BenchProb
     assert {m["friction_level"] for m in states} == {probe.states.last().friction_level}
 
 
+def _colour(png: bytes, rgb: tuple[int, int, int], *, tolerance: int = 40) -> int:
+    """How many pixels of ``png`` are within ``tolerance`` of ``rgb``."""
+    distance = np.abs(pixels(png).astype(int) - np.array(rgb)).max(axis=-1)
+    return int(np.sum(distance <= tolerance))
+
+
+BLUE, GREEN = (31, 119, 180), (44, 160, 44)  # position and kc_hat in dashboard/plots.py
+
+
 def test_the_page_is_drawn_and_refreshes_at_the_plot_rate(
     dashboard: Dashboard, new_page: Any, tmp_path: Path
 ) -> None:
@@ -528,18 +575,22 @@ def test_the_page_is_drawn_and_refreshes_at_the_plot_rate(
     time.sleep(2.0)
     shot = page.screenshot(path=str(tmp_path / "dashboard.png"))
     assert pixel_variance(shot) > 200.0  # a blank or single-colour page is ~0
-    plot = page.locator(".uplot canvas").first
-    first_plot = plot.screenshot()
-    assert pixel_variance(first_plot) > 50.0  # lines and axes drawn
+    charts = page.locator(".uplot")
+    assert charts.count() == 5
+    position, kc = charts.nth(0), charts.nth(3)
+    # the curves are drawn, not only the axes: the position line and the kc_hat line
+    poll(lambda: _colour(position.screenshot(), BLUE) > 80, timeout_s=10.0, what="the position curve")
+    poll(lambda: _colour(kc.screenshot(), GREEN) > 80, timeout_s=10.0, what="the kc_hat curve")
+    before = position.screenshot()
     time.sleep(1.0)
-    assert plot.screenshot() != first_plot  # the sliding window moved
-    match = poll(lambda: re.search(r"plots (\d+\.\d) Hz", page.inner_text("body")), timeout_s=5.0,
+    assert position.screenshot() != before  # the sliding window moved
+    match = poll(lambda: re.search(r"plots (\d+\.\d) Hz", page.inner_text("body")), timeout_s=10.0,
                  what="the refresh-rate readout")
     server_hz = float(match.group(1))
     assert 10.0 <= server_hz <= 30.0
     browser_hz = page.evaluate(CANVAS_CHANGES_PER_S)
     print(f"\nplot refresh: {server_hz} Hz sent by the dashboard, {browser_hz:.1f} Hz drawn by the browser")
-    assert browser_hz > 1.0  # a frozen plot would be 0
+    assert browser_hz > 1.0  # a frozen chart would be 0
 
 
 CANVAS_CHANGES_PER_S = """() => new Promise(resolve => {

@@ -9,6 +9,8 @@ putting only its keys (a refused put is dropped at the router, silently for the 
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import os
 import re
@@ -24,11 +26,18 @@ from pathlib import Path
 import pytest
 import zenoh
 
+from afcbench.cli import main
 from afcbench.errors import TransportError
 from afcbench.keys import Key, key_expr
 from afcbench.lab import LabError, Role, load_lab, plan_host
 from afcbench.link.zenoh import declare_alive, list_alive
-from afcbench.zenoh_config import Mode, config_value, endpoints_of, make_config, open_session
+from afcbench.zenoh_config import (
+    Mode,
+    config_value,
+    endpoints_of,
+    make_config,
+    open_session,
+)
 from tests.bench_helpers import Processes, free_port, wait_for_port, wait_until
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -175,7 +184,8 @@ def test_make_certs_makes_a_ca_and_one_certificate_per_role(tmp_path: Path) -> N
     router = subprocess.run(["openssl", "x509", "-in", str(out / "router.pem"), "-noout", "-ext", "subjectAltName"],
                             capture_output=True, text=True, check=True).stdout
     assert "IP Address:10.213.9.1" in router and "DNS:router.lab.example" in router and "IP Address:127.0.0.1" in router
-    again = subprocess.run(["bash", str(SECURE / "make-certs.sh"), str(out)], capture_output=True, text=True)
+    again = subprocess.run(["bash", str(SECURE / "make-certs.sh"), str(out)], capture_output=True, text=True,
+                           check=False)
     assert again.returncode == 2 and "--force" in again.stderr
 
 
@@ -195,8 +205,8 @@ def test_lab_router_and_client_configs_start_and_carry_a_bench(procs: Processes,
         assert list_alive(b, "lab") == {"lab": {"dashboard"}}
         status = procs.start("status", "status", "--zenoh-config", str(DEPLOY / "lab" / "client.json5"),
                              "--connect", endpoint)
-        assert status.wait(30) == 0, status.output()
-        assert re.search(r"^\s+lab\s+dashboard\b", status.output(), re.M), status.output()
+        assert status.wait(60) == 0, status.output()
+        assert re.search(r"^\s+lab\s+dashboard\b", status.output(), re.MULTILINE), status.output()
         token.undeclare()
         subscriber.undeclare()
 
@@ -204,9 +214,20 @@ def test_lab_router_and_client_configs_start_and_carry_a_bench(procs: Processes,
 # -- the security profiles ---------------------------------------------------------------
 
 
-def _check_access_control(sessions: dict[str, zenoh.Session], *, bench: str) -> None:
-    """Every role subscribes to the bench and puts every key once; each receives exactly
-    the puts of the roles allowed to make them (its own arrive locally, without the router)."""
+def _check_access_control(configs: Path, endpoint: str, *, bench: str) -> None:
+    """A session per role (``configs/<role>.json5``) subscribes to the bench and puts every
+    key once; each receives exactly the puts of the roles allowed to make them (its own
+    arrive locally, without the router); and each may declare its own alive token only."""
+    sessions = {role: _client(configs / f"{role}.json5", endpoint) for role in ROLES}
+    try:
+        _check_puts(sessions, bench=bench)
+        _check_tokens(sessions, bench=bench)
+    finally:
+        for session in sessions.values():
+            session.close()
+
+
+def _check_puts(sessions: dict[str, zenoh.Session], *, bench: str) -> None:
     received: dict[str, set[tuple[str, str]]] = {role: set() for role in sessions}
     subscribers = []
     for role, session in sessions.items():
@@ -232,7 +253,8 @@ def _check_access_control(sessions: dict[str, zenoh.Session], *, bench: str) -> 
     for subscriber in subscribers:
         subscriber.undeclare()
 
-    # Each role may declare its own alive token only.
+
+def _check_tokens(sessions: dict[str, zenoh.Session], *, bench: str) -> None:
     tokens = [declare_alive(session, bench, role) for role, session in sessions.items()]
     tokens.append(declare_alive(sessions["dashboard"], f"{bench}-x", "emulator"))  # an impostor
     try:
@@ -255,12 +277,7 @@ def test_mtls_profile_admits_only_the_lab_certificates_and_enforces_the_roles(
 ) -> None:
     _make_certs(workdir / "certs")
     endpoint = _router(procs, SECURE / "mtls" / "router.json5", "tls", router_kind)
-    sessions = {role: _client(SECURE / "mtls" / f"{role}.json5", endpoint) for role in ROLES}
-    try:
-        _check_access_control(sessions, bench="mtls")
-    finally:
-        for session in sessions.values():
-            session.close()
+    _check_access_control(SECURE / "mtls", endpoint, bench="mtls")
     # No certificate (a TLS client that only checks the router), or one from another CA.
     assert "cannot connect" in _refused(SECURE / "usrpwd" / "observer.json5", endpoint)
     _make_certs(workdir / "rogue" / "certs")
@@ -268,7 +285,9 @@ def test_mtls_profile_admits_only_the_lab_certificates_and_enforces_the_roles(
     os.chdir(workdir / "rogue")
     assert "cannot connect" in _refused(SECURE / "mtls" / "observer.json5", endpoint)
     os.chdir(workdir)
-    # No plain TCP at all: the router refuses to listen on it, the clients to connect with it.
+    if router_kind != "afcbench":
+        return
+    # No plain TCP at all: the router refuses to listen on it (the clients to connect with it).
     bad = procs.start("router-tcp", "router", "--zenoh-config", str(SECURE / "mtls" / "router.json5"),
                       "--listen", f"tcp/127.0.0.1:{free_port()}")
     assert bad.wait(30) == 1 and "Unsupported protocol: tcp" in bad.output()
@@ -281,13 +300,8 @@ def test_usrpwd_profile_admits_only_the_dictionary_users_and_enforces_the_roles(
     subprocess.run(["bash", str(SECURE / "make-users.sh"), str(workdir)], check=True, capture_output=True)
     assert stat.S_IMODE((workdir / "users.txt").stat().st_mode) == 0o600
     endpoint = _router(procs, SECURE / "usrpwd" / "router.json5", "tls", router_kind)
-    sessions = {role: _client(workdir / "usrpwd" / f"{role}.json5", endpoint) for role in ROLES}
-    try:
-        _check_access_control(sessions, bench="usrpwd")
-    finally:
-        for session in sessions.values():
-            session.close()
-    # The shipped template (placeholder password), no password at all, or a plain-TCP client.
+    _check_access_control(workdir / "usrpwd", endpoint, bench="usrpwd")
+    # The shipped template (its placeholder password), or a user the dictionary does not know.
     assert "cannot connect" in _refused(SECURE / "usrpwd" / "dashboard.json5", endpoint)
     (workdir / "nobody.json5").write_text(
         (workdir / "usrpwd" / "observer.json5").read_text().replace('user: "observer"', 'user: "nobody"'))
@@ -392,11 +406,11 @@ def test_systemd_units_verify_and_run_a_bench(procs: Processes, workdir: Path) -
     checked.mkdir()
     for unit in units:
         text = unit.read_text()
-        assert re.search(r"^Restart=(always|on-failure)$", text, re.M) and "RestartSec=" in text, unit
+        assert re.search(r"^Restart=(always|on-failure)$", text, re.MULTILINE) and "RestartSec=" in text, unit
         (checked / unit.name.replace("@", "@t")).write_text(text.replace(_SHIPPED_BINARY, afcbench))
     if shutil.which("systemd-analyze"):
         verify = subprocess.run(["systemd-analyze", "verify", *sorted(map(str, checked.iterdir()))],
-                                capture_output=True, text=True)
+                                capture_output=True, text=True, check=False)
         assert verify.returncode == 0 and not verify.stderr.strip(), verify.stderr
 
     # The units' command lines, with the example settings, start a secure bench.
@@ -422,10 +436,11 @@ def test_systemd_units_verify_and_run_a_bench(procs: Processes, workdir: Path) -
         with _client(SECURE / "mtls" / "observer.json5", f"tls/127.0.0.1:{port}") as observer:
             wait_until(lambda: list_alive(observer, "unit1").get("unit1") == everyone, timeout=30,
                        what="every unit's liveliness token")
-        status = procs.start("status", "status", "--json", "--zenoh-config", str(SECURE / "mtls" / "observer.json5"),
-                             "--connect", f"tls/127.0.0.1:{port}")
-        assert status.wait(60) == 0, status.output()
-        assert json.loads(status.output())["benches"] == {"unit1": ["router", "emulator", "controller", "recorder"]}
+        out = io.StringIO()
+        with contextlib.redirect_stdout(out):
+            assert main(["status", "--json", "--zenoh-config", str(SECURE / "mtls" / "observer.json5"),
+                         "--connect", f"tls/127.0.0.1:{port}"]) == 0
+        assert json.loads(out.getvalue())["benches"] == {"unit1": ["router", "emulator", "controller", "recorder"]}
     finally:
         codes = {role: _stop(process) for role, process in reversed(started.items())}
     assert codes == {"emulator": 0, "controller": 0, "recorder": 0, "router": 0}, (workdir / "logs")

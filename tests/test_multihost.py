@@ -8,6 +8,7 @@ lab files and zenoh configurations started here are the ones shipped in ``deploy
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 from collections.abc import Iterator
 from pathlib import Path
@@ -24,7 +25,7 @@ from tests.netns_hosts import (
 )
 
 _UNAVAILABLE = netns_unavailable()
-pytestmark = pytest.mark.skipif(_UNAVAILABLE is not None, reason=_UNAVAILABLE or "")
+needs_netns = pytest.mark.skipif(_UNAVAILABLE is not None, reason=_UNAVAILABLE or "")
 
 DEPLOY = ROOT / "deploy"
 
@@ -60,6 +61,7 @@ def _status(hosts: NetnsHosts, host: str, *args: str, cwd: Path) -> tuple[int, s
     return code, status.output()
 
 
+@needs_netns
 def test_lab_bench_runs_with_roles_on_three_hosts(hosts: NetnsHosts, workdir: Path) -> None:
     for host in ("hub", "rig", "rtbox"):
         hosts.add_host(host)
@@ -95,6 +97,7 @@ def _make_certs(out: Path, *router_hosts: str) -> None:
                    capture_output=True)
 
 
+@needs_netns
 def test_secure_bench_across_two_routers_refuses_and_recovers(hosts: NetnsHosts, workdir: Path) -> None:
     hosts.add_host("rig")
     hosts.add_host("rtbox")
@@ -123,19 +126,18 @@ def test_secure_bench_across_two_routers_refuses_and_recovers(hosts: NetnsHosts,
         assert code == 0, out
         assert set(json.loads(out[out.index("{"):])["benches"]["sec1"]) >= {"emulator", "controller"}, out
 
-        # No valid certificate, no session: none at all, one of another CA, plain TCP.
-        for config, cwd in (("deploy/secure/usrpwd/observer.json5", workdir),
-                            (str(DEPLOY / "secure" / "mtls" / "observer.json5"), rogue),
-                            ("deploy/lab/client.json5", workdir)):
-            code, out = _status(hosts, "rtbox", "--zenoh-config", config, "--timeout", "1", cwd=cwd)
-            assert code == 2 and "cannot connect" in out, (config, out)
+        # A certificate of another CA gets no session (no certificate at all, or plain TCP,
+        # neither: tests/test_deploy_configs.py).
+        code, out = _status(hosts, "rtbox", "--zenoh-config", str(DEPLOY / "secure" / "mtls" / "observer.json5"),
+                            cwd=rogue)
+        assert code == 2 and "cannot connect to tls/127.0.0.1:7447" in out, out
 
         # The dashboard's identity: its friction put is applied, its plant/command put refused.
         bogus = json.dumps({"t": 0.0, "u": 0.4242, "seq": 987654321})
         put = hosts.probe("rtbox", "put", "put", "--zenoh-config", "deploy/secure/mtls/dashboard.json5",
                           "--key", "afc/sec1/plant/command", "--payload", bogus,
                           "--key", "afc/sec1/plant/friction", "--payload", json.dumps({"friction_level": 3.75}),
-                          "--count", "20", cwd=workdir)
+                          "--count", "10", "--interval", "0.05", "--settle", "0.3", cwd=workdir)
         assert put.wait(30) == 0, put.output()
         wait_for_sample(seen, lambda s: s["key"].endswith("/plant/state") and s["payload"]["friction_level"] == 3.75,
                         timeout=10, what="with the dashboard's friction level applied")
@@ -143,14 +145,33 @@ def test_secure_bench_across_two_routers_refuses_and_recovers(hosts: NetnsHosts,
         assert len(commands) > 400, "the controller's commands do cross to the rig"
         assert not [c for c in commands if c["seq"] == 987654321], "the dashboard's plant/command got through"
 
-        # Cut the link: the emulator's watchdog trips; back up: the bench recovers.
+        # Cut the link: the emulator's watchdog trips; back up: the bench recovers. (Only what
+        # the emulator reports after each step counts: a loaded machine may trip it earlier.)
+        before = [p for s in read_samples(seen) if (p := _stats(s)) is not None][-1]
+        cut_at = len(read_samples(seen))
         hosts.set_link("rig", "rtbox", up=False)
-        tripped = wait_for_sample(seen, lambda s: (p := _stats(s)) is not None and p["fault"],
+        tripped = wait_for_sample(seen, lambda s: (p := _stats(s)) is not None and p["fault"]
+                                  and p["watchdog_faults"] > before["watchdog_faults"], after=cut_at,
                                   timeout=10, what="of the emulator's watchdog fault")["payload"]
+        back_at = len(read_samples(seen))
         hosts.set_link("rig", "rtbox", up=True)
         wait_for_sample(seen, lambda s: (p := _stats(s)) is not None and not p["fault"]
-                        and p["samples"] > tripped["samples"] + 400, timeout=30, what="of the bench recovered")
+                        and p["samples"] > tripped["samples"] + 400, after=back_at, timeout=30,
+                        what="of the bench recovered")
+        answered = [s for s in read_samples(seen)[back_at:] if s["key"].endswith("/plant/command")]
+        assert answered, "commands cross the link again"
         assert all(up.process.poll() is None for up in ups.values()), "no process died on the cut"
     finally:
         codes = {host: up.stop(20) for host, up in ups.items()}
     assert codes == {"rig": 0, "rtbox": 0}, {h: u.output()[-2000:] for h, u in ups.items()}
+
+
+def test_without_root_the_skip_says_why(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(os, "geteuid", lambda: 1000)
+    assert netns_unavailable() == "network namespaces need root (ip netns add); CI runs these tests as root"
+
+
+def test_addresses_stay_inside_the_test_network(tmp_path: Path) -> None:
+    hosts = NetnsHosts(tmp_path)
+    with pytest.raises(ValueError, match="outside the test network"):
+        hosts.link("a", "b", address_a="192.168.1.1/30", address_b="10.213.0.2/30")

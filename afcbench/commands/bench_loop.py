@@ -53,7 +53,7 @@ def bench_loop(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def _ip(*words: str) -> None:
-    done = subprocess.run(["ip", *words], capture_output=True, text=True, timeout=30)
+    done = subprocess.run(["ip", *words], capture_output=True, text=True, timeout=30, check=False)
     if done.returncode != 0:
         raise TransportError(f"ip {' '.join(words)}: {done.stderr.strip() or f'exit code {done.returncode}'}")
 
@@ -80,7 +80,7 @@ def _in_own_namespace(args: argparse.Namespace) -> dict[str, Any]:
             "--scenario", args.scenario, *link_arguments(args), *(["--baseline"] if args.baseline else [])]
     with _multicast_namespace() as name:
         done = subprocess.run(["ip", "netns", "exec", name, sys.executable, "-m", "afcbench.cli", *argv],
-                              capture_output=True, text=True, timeout=3 * args.duration + 180)
+                              capture_output=True, text=True, timeout=3 * args.duration + 180, check=False)
     if done.returncode != 0:
         raise TransportError(f"the benchmark inside namespace {name} failed: {done.stderr.strip()[-2000:]}")
     result: dict[str, Any] = json.loads(done.stdout)

@@ -15,9 +15,15 @@ from collections.abc import Iterable, Mapping
 
 from afcbench.errors import TransportError
 from afcbench.keys import validate_bench_id
-from afcbench.zenoh_config import DEFAULT_ROUTER_ENDPOINT, Mode, endpoints_of, make_config, open_session
+from afcbench.zenoh_config import (
+    DEFAULT_ROUTER_ENDPOINT,
+    Mode,
+    endpoints_of,
+    make_config,
+    open_session,
+)
 
-__all__ = ["register", "run", "format_status", "query_status", "ROLE_ORDER"]
+__all__ = ["ROLE_ORDER", "format_status", "query_status", "register", "run"]
 
 _log = logging.getLogger(__name__)
 

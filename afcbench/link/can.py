@@ -40,23 +40,23 @@ import time
 from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from enum import Enum
-from typing import Any
+from typing import Any, ClassVar
 
 import can
 
 from afcbench.errors import TransportError
-from afcbench.link.base import ControllerLink, PlantLink, _LinkBase
+from afcbench.link.base import ControllerLink, PlantLink
 from afcbench.link.can_codec import CanCodec, CanFrameError
-from afcbench.messages import PlantCommand, PlantState
 
 __all__ = [
+    "DEFAULT_CHANNELS",
     "CanBusConfig",
     "CanBusEnd",
     "CanControllerLink",
     "CanCounters",
     "CanInterface",
     "CanPlantLink",
-    "DEFAULT_CHANNELS",
+    "check_multicast_is_contained",
     "frame_fault",
     "in_default_network_namespace",
     "network_namespace_name",
@@ -66,7 +66,7 @@ __all__ = [
 _log = logging.getLogger(__name__)
 
 _FRAME_BYTES = 8
-_POLL_S = 0.1
+_POLL_S = 0.05
 _SEND_TIMEOUT_S = 0.005
 BACKOFF_S = (0.05, 2.0)
 """first and longest wait between two attempts to reopen a lost bus"""
@@ -143,7 +143,10 @@ def in_default_network_namespace() -> bool | None:
         return None
 
 
-def _check_multicast_is_contained(config: CanBusConfig) -> None:
+def check_multicast_is_contained(config: CanBusConfig) -> None:
+    """Raise :class:`TransportError` unless udp_multicast may run here (see the module docstring)."""
+    if config.interface is not CanInterface.UDP_MULTICAST:
+        return
     default = in_default_network_namespace()
     if default is False:
         return
@@ -162,7 +165,7 @@ def open_bus(config: CanBusConfig) -> can.BusABC:
     """Open the bus of ``config``; a clear :class:`TransportError` when it cannot be."""
     kwargs: dict[str, Any] = {}
     if config.interface is CanInterface.UDP_MULTICAST:
-        _check_multicast_is_contained(config)
+        check_multicast_is_contained(config)
         kwargs["hop_limit"] = 1  # never past the first router, should a namespace have one
     elif config.interface is CanInterface.VIRTUAL:
         kwargs["receive_own_messages"] = False
@@ -179,7 +182,8 @@ def open_bus(config: CanBusConfig) -> can.BusABC:
                        f"{config.channel} type vcan; ip link set up {config.channel}` (docs/can.md)"
         raise TransportError(f"cannot open the CAN bus {config}: {err}{hint}") from err
     except (can.CanError, ValueError, ImportError) as err:
-        raise TransportError(f"cannot open the CAN bus {config}: {err}") from err
+        cause = f" ({err.__cause__})" if err.__cause__ is not None else ""
+        raise TransportError(f"cannot open the CAN bus {config}: {err}{cause}") from err
 
 
 def frame_fault(message: can.Message, known_ids: Iterable[int] | frozenset[int]) -> tuple[str, str] | None:
@@ -330,7 +334,7 @@ class CanBusEnd:
                 continue
             try:
                 self._on_frame(message)
-            except Exception as err:  # never let a surprise kill the reader thread
+            except Exception as err:  # noqa: BLE001 - never let a surprise kill the reader thread
                 self._on_fault("internal", f"{type(err).__name__}: {err}")
 
     def close(self) -> None:
@@ -352,27 +356,40 @@ def _shutdown(bus: can.BusABC) -> None:
 
 
 class _CanLink:
-    """What both CAN ends share: the codec, the bus end, and sorting received frames."""
+    """What both CAN ends share: the codec, the bus end, and sorting received frames.
 
-    _link: _LinkBase[Any, Any]
+    A mixin before :class:`PlantLink` / :class:`ControllerLink`; ``_sends_state`` says
+    which end it is.
+    """
 
-    def _start(self, config: CanBusConfig, *, codec: CanCodec | None, sends_state: bool,
-               opener: Callable[[CanBusConfig], can.BusABC], backoff_s: tuple[float, float]) -> None:
+    _sends_state: ClassVar[bool]
+    _reject: Callable[[str, str], None]  # from _LinkBase
+    _receive_fields: Callable[[Mapping[str, Any]], None]  # from _LinkBase
+
+    def __init__(
+        self,
+        config: CanBusConfig,
+        *,
+        codec: CanCodec | None = None,
+        opener: Callable[[CanBusConfig], can.BusABC] = open_bus,
+        backoff_s: tuple[float, float] = BACKOFF_S,
+    ) -> None:
+        super().__init__()  # the link's base (no arguments)
         self.codec = codec = codec or CanCodec()
-        sending, receiving = (codec.state, codec.command) if sends_state else (codec.command, codec.state)
+        sends, receives = (codec.state, codec.command) if self._sends_state else (codec.command, codec.state)
         self._encode: Callable[[Any], tuple[tuple[int, bytes], ...]] = (
-            codec.encode_state if sends_state else codec.encode_command)
-        self._assembler = receiving.assembler()
-        self._send_ids = frozenset(sending.ids)
+            codec.encode_state if self._sends_state else codec.encode_command)
+        self._assembler = receives.assembler()
+        self._send_ids = frozenset(sends.ids)
         self._known_ids = frozenset(codec.frames)
         self.echoes = 0
-        self._end = CanBusEnd(config, on_frame=self._on_frame, on_fault=self._link._reject,
+        self._end = CanBusEnd(config, on_frame=self._on_frame, on_fault=self._reject,
                               name=type(self).__name__, opener=opener, backoff_s=backoff_s)
 
     def _on_frame(self, message: can.Message) -> None:
         fault = frame_fault(message, self._known_ids)
         if fault is not None:
-            self._link._reject(*fault)
+            self._reject(*fault)
             return
         if message.arbitration_id in self._send_ids:
             self.echoes += 1
@@ -380,13 +397,16 @@ class _CanLink:
         try:
             fields = self._assembler.feed(message.arbitration_id, message.data)
         except CanFrameError as err:
-            self._link._reject(err.kind, str(err))
+            self._reject(err.kind, str(err))
             return
         if fields is not None:
-            self._link._receive_fields(fields)
+            self._receive_fields(fields)
 
-    def _send(self, message: PlantState | PlantCommand) -> None:
+    def _transmit(self, message: Any) -> None:
         self._end.send(self._encode(message))
+
+    def _shutdown(self) -> None:
+        self._end.close()
 
     def can_counters(self) -> CanCounters:
         end = self._end
@@ -401,42 +421,10 @@ class _CanLink:
 class CanPlantLink(_CanLink, PlantLink):
     """The emulator's end: sends the state frames, receives the command frames."""
 
-    def __init__(
-        self,
-        config: CanBusConfig,
-        *,
-        codec: CanCodec | None = None,
-        opener: Callable[[CanBusConfig], can.BusABC] = open_bus,
-        backoff_s: tuple[float, float] = BACKOFF_S,
-    ) -> None:
-        PlantLink.__init__(self)
-        self._link = self
-        self._start(config, codec=codec, sends_state=True, opener=opener, backoff_s=backoff_s)
-
-    def _transmit(self, message: PlantState) -> None:
-        self._send(message)
-
-    def _shutdown(self) -> None:
-        self._end.close()
+    _sends_state = True
 
 
 class CanControllerLink(_CanLink, ControllerLink):
     """The controller's end: receives the state frames, sends the command frames."""
 
-    def __init__(
-        self,
-        config: CanBusConfig,
-        *,
-        codec: CanCodec | None = None,
-        opener: Callable[[CanBusConfig], can.BusABC] = open_bus,
-        backoff_s: tuple[float, float] = BACKOFF_S,
-    ) -> None:
-        ControllerLink.__init__(self)
-        self._link = self
-        self._start(config, codec=codec, sends_state=False, opener=opener, backoff_s=backoff_s)
-
-    def _transmit(self, message: PlantCommand) -> None:
-        self._send(message)
-
-    def _shutdown(self) -> None:
-        self._end.close()
+    _sends_state = False

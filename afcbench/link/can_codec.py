@@ -42,14 +42,14 @@ from afcbench.messages import PlantCommand, PlantState
 
 __all__ = [
     "COMMAND_FRAMES",
+    "DBC_RESOURCE",
+    "STATE_FRAMES",
     "CanCodec",
     "CanCodecError",
     "CanFrameError",
-    "DBC_RESOURCE",
     "FrameAssembler",
     "FrameLayout",
     "MessageFrames",
-    "STATE_FRAMES",
     "SignalLayout",
     "dbc_path",
     "load_database",
@@ -168,7 +168,7 @@ class SignalLayout:
 class FrameLayout:
     """One DBC frame: its identifier, its signals, a packer and cantools' unpacker."""
 
-    __slots__ = ("frame_id", "name", "signals", "_message", "_packing")
+    __slots__ = ("_message", "_packing", "frame_id", "name", "signals")
 
     def __init__(self, message: DbcMessage) -> None:
         if message.is_extended_frame or message.is_fd or message.length != _FRAME_BYTES:
@@ -196,7 +196,7 @@ class FrameLayout:
 
     def unpack_raw(self, data: bytes | bytearray) -> dict[str, int]:
         """The raw signal values of 8 data bytes."""
-        return self._message.decode(data, decode_choices=False, scaling=False)  # type: ignore[return-value]
+        return self._message.decode(bytes(data), decode_choices=False, scaling=False)  # type: ignore[return-value]
 
     def unpack(self, data: bytes | bytearray) -> dict[str, float | int]:
         """The physical signal values of 8 data bytes."""
@@ -242,9 +242,9 @@ class MessageFrames:
     full ``seq``, each other one ``seq_check`` (``seq`` modulo 16). The signals are named
     after the message's fields."""
 
-    __slots__ = ("cls", "frames", "ids", "_bools")
+    __slots__ = ("_bools", "cls", "frames", "ids")
 
-    def __init__(self, cls: type[PlantState] | type[PlantCommand], frames: Sequence[FrameLayout]) -> None:
+    def __init__(self, cls: type[PlantState | PlantCommand], frames: Sequence[FrameLayout]) -> None:
         self.cls = cls
         self.frames = tuple(frames)
         self.ids = tuple(f.frame_id for f in self.frames)
@@ -282,7 +282,7 @@ class MessageFrames:
 class FrameAssembler:
     """Joins the frames of one message into its fields; fed by one reader thread."""
 
-    __slots__ = ("_layout", "_index", "_parts")
+    __slots__ = ("_index", "_layout", "_parts")
 
     def __init__(self, layout: MessageFrames) -> None:
         self._layout = layout

@@ -21,6 +21,8 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable
+from typing import Self
+
 import can
 import msgspec
 
@@ -102,7 +104,7 @@ class CanTap:
     def close(self) -> None:
         self._end.close()
 
-    def __enter__(self) -> CanTap:
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, *_exc: object) -> None:

@@ -13,8 +13,8 @@ from typing import Any
 
 from afcbench.link.base import ControllerLink, PlantLink
 
-__all__ = ["Transport", "add_link_arguments", "can_bus_config", "link_arguments", "open_controller_link",
-           "open_plant_link"]
+__all__ = ["Transport", "add_link_arguments", "can_bus_config", "check_link_arguments", "link_arguments",
+           "open_controller_link", "open_plant_link"]
 
 
 class Transport(str, Enum):
@@ -58,6 +58,15 @@ def can_bus_config(args: argparse.Namespace) -> Any:
         raise TransportError("--can-interface virtual joins buses inside one process only (tests); between "
                              "processes use socketcan, or udp_multicast inside a network namespace (docs/can.md)")
     return config
+
+
+def check_link_arguments(args: argparse.Namespace) -> None:
+    """Fail now, with a clear :class:`~afcbench.errors.TransportError`, on link options that
+    a bench process would refuse (for ``afcbench up``, before it starts anything)."""
+    if Transport(args.transport) is Transport.CAN:
+        from afcbench.link.can import check_multicast_is_contained
+
+        check_multicast_is_contained(can_bus_config(args))
 
 
 def open_plant_link(args: argparse.Namespace, *, session: Any, bench: str) -> PlantLink:
