@@ -24,7 +24,7 @@ from typing import Any
 from afcbench.cli_args import add_scenario_arguments, scenario_from_args
 from afcbench.errors import AfcbenchError
 from afcbench.keys import DEFAULT_BENCH, validate_bench_id
-from afcbench.link.factory import add_link_arguments, link_arguments
+from afcbench.link.factory import add_link_arguments, check_link_arguments, link_arguments
 from afcbench.node import stop_on_signals
 from afcbench.zenoh_config import DEFAULT_ROUTER_ENDPOINT, validate_endpoint
 
@@ -129,7 +129,8 @@ class Bench:
         if a.record:
             if "record" not in available:
                 raise LaunchError("--record: the recorder (afcbench record) is not available in this version")
-            children.append(Child("recorder", _cli("record", *scenario_args, "--out", str(a.record), *common), str(a.record)))
+            recorder = ["record", *scenario_args, "--out", str(a.record), *common, *link_arguments(a)]
+            children.append(Child("recorder", _cli(*recorder), str(a.record)))
         controller = ["controller", *scenario_args, *common, *link_arguments(a), "--telemetry-every", str(a.telemetry_every)]
         children.append(Child("controller", _cli(*controller)))
         emulator = ["emulator", *scenario_args, *common, *link_arguments(a), "--clock", a.clock]
@@ -244,6 +245,7 @@ def run(args: argparse.Namespace) -> int:
     if not (args.connect or args.listen).startswith("tcp/"):
         raise LaunchError("afcbench up needs a tcp/HOST:PORT endpoint for its router")
     scenario, explicit = scenario_from_args(args)  # fail here, before anything starts
+    check_link_arguments(args)
     bench = Bench(args)
     stop = threading.Event()
     exit_code = 0

@@ -230,9 +230,10 @@ class DashboardApp:
         self.controls.tick()
         if not self.server.get_clients():
             return  # nothing to draw for; a browser that connects gets the next frame
-        trace = self.model.trace(float(self.window.value))
+        window_s = float(self.window.value)
+        trace = self.model.trace(window_s)
         with self.server.atomic():
-            self.plots.update(trace, self.model)
+            self.plots.update(trace, self.model, window_s=window_s)
             state = self.model.state
             if state is not None:
                 telemetry = self.model.telemetry

@@ -4,6 +4,13 @@ Position and reference; the error; the compensation action w beside the nominal 
 the total input); kc_hat against the true kc; and the loops' latency p99 from
 ``bench/stats``. One thread calls :meth:`Plots.update` at the refresh rate; each chart
 gets at most ``max_points`` points of the sliding window, whatever the loop's rate.
+
+The x axis is time relative to the newest sample (0 = now), over exactly the window:
+viser's chart keeps the user's zoom by re-applying the x bounds *relative to the data's
+extent* after each update, and on a browser that draws slowly that bookkeeping drifts
+when the extent slides (the newest data ended up off the right edge). A fixed extent
+[-window, 0] cannot drift; while less than a window of data exists, the oldest sample
+is repeated at -window.
 """
 
 from __future__ import annotations
@@ -32,8 +39,16 @@ def _series(label: str, stroke: str, *, width: float = 1.5, dash: tuple[float, .
     return series
 
 
-_X: uplot.Series = {"label": "t [s]"}
+_X: uplot.Series = {"label": "t - now [s]"}
+LATENCY_SPAN_S = 120.0
 _NO_TIME: dict[str, uplot.Scale] = {"x": {"time": False}}
+
+
+def _pinned(x: np.ndarray, span: float, *series: np.ndarray) -> tuple[np.ndarray, ...]:
+    """``(x, *series)`` reaching back to ``-span``: the first sample repeated there if needed."""
+    if x[0] <= -span:
+        return (x, *series)
+    return (np.concatenate(([-span], x)), *(np.concatenate((s[:1], s)) for s in series))
 
 
 def _hold(points: Sequence[StatsPoint], x: np.ndarray, field: str) -> np.ndarray:
@@ -82,7 +97,7 @@ class Plots:
         self.latency = gui.add_uplot(
             (empty, empty, empty),
             (
-                {"label": "s ago"},
+                _X,
                 _series("emulator p99 [µs]", _PURPLE),
                 _series("controller p99 [µs]", _ORANGE),
             ),
@@ -93,17 +108,18 @@ class Plots:
         self.frames = 0
         """Chart updates sent (the refresh-rate readout counts these)."""
 
-    def update(self, trace: Trace, model: BenchModel) -> None:
+    def update(self, trace: Trace, model: BenchModel, *, window_s: float) -> None:
         """Send the window ``trace`` (and the stats history) if anything changed; an empty
         trace leaves the charts as they are."""
         newest = float(trace.t[-1]) if len(trace) else None
         if newest is not None and newest != self._last_t:  # (an empty update would blank a chart)
             self._last_t = newest
             view = trace.decimated(self.max_points)
-            self.position.data = (view.t, view.reference, view.position)
-            self.error.data = (view.t, view.error)
-            self.action.data = (view.t, view.u_nominal, view.compensation, view.u)
-            self.kc.data = (view.t, view.kc, view.kc_hat)
+            x = view.t - newest
+            self.position.data = _pinned(x, window_s, view.reference, view.position)
+            self.error.data = _pinned(x, window_s, view.error)
+            self.action.data = _pinned(x, window_s, view.u_nominal, view.compensation, view.u)
+            self.kc.data = _pinned(x, window_s, view.kc, view.kc_hat)
             self.frames += 1
         self._update_latency(model)
 
@@ -117,7 +133,8 @@ class Plots:
         if times.size == 0:
             return
         now = float(times[-1])
-        self.latency.data = (
-            times - now,
+        times = times[times >= now - LATENCY_SPAN_S]
+        self.latency.data = _pinned(
+            times - now, LATENCY_SPAN_S,
             *(_hold(histories[role], times, "latency_p99_us") for role in LATENCY_ROLES),
         )

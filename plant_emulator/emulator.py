@@ -12,7 +12,8 @@ Two clocks (SPEC §3):
 Watchdog: armed by the first valid command; then with no valid command for ``watchdog_s`` the emulator applies u = 0, sets its
 fault flag (``bench/stats``: ``fault``, ``watchdog_faults``) and resumes when commands
 return, as a drive does on a lost fieldbus. The loop owns the plant; links and puts only
-hand it validated messages.
+hand it validated messages. ``mirror_state`` also hands every state sample to observers
+(in CAN mode the samples travel as frames, and the dashboard and recorder see them on Zenoh).
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ from enum import Enum
 
 from afcbench.bench_stats import RunTotals, StatsWindow
 from afcbench.link.base import PlantLink
-from afcbench.messages import BenchStats, FrictionPut, PlantCommand
+from afcbench.messages import BenchStats, FrictionPut, PlantCommand, PlantState
 from afcbench.rt import NS_PER_S, Clock, WallClock, gc_frozen
 from afcbench.scenario import Scenario
 from plant_emulator.emulated import EmulatedPlant
@@ -72,6 +73,7 @@ class Emulator:
         friction_puts: Callable[[], list[FrictionPut]],
         publish_stats: Callable[[BenchStats], None],
         rejected_elsewhere: Callable[[], int] = lambda: 0,
+        mirror_state: Callable[[PlantState], None] | None = None,
         options: EmulatorOptions = EmulatorOptions(),
         clock: Clock | None = None,
     ) -> None:
@@ -81,6 +83,7 @@ class Emulator:
         self._friction_puts = friction_puts
         self._publish_stats = publish_stats
         self._rejected_elsewhere = rejected_elsewhere
+        self._mirror = mirror_state
         self.options = options
         self.clock = clock or WallClock()
         self.Ts = scenario.controller.Ts
@@ -104,8 +107,11 @@ class Emulator:
         return self.link.counters().rejected_total + self._rejected_elsewhere()
 
     def _publish_state(self, now_ns: int) -> None:
-        self.link.publish_state(self.emulated.state(self.seq))
+        state = self.emulated.state(self.seq)
+        self.link.publish_state(state)
         self._published_ns[self.seq % _RING] = now_ns
+        if self._mirror is not None:
+            self._mirror(state)
 
     def _apply_friction_puts(self) -> bool:
         puts = self._friction_puts()

@@ -10,7 +10,7 @@ from typing import Any
 
 from afcbench.cli_args import add_scenario_arguments, scenario_from_args
 from afcbench.keys import Key
-from afcbench.link.factory import add_link_arguments, open_plant_link
+from afcbench.link.factory import Transport, add_link_arguments, open_plant_link
 from afcbench.link.zenoh import SupervisoryChannel
 from afcbench.messages import FrictionPut
 from afcbench.node import BenchNode, add_node_arguments, add_realtime_arguments, stop_after, stop_on_signals, write_json
@@ -65,6 +65,9 @@ def run(args: argparse.Namespace) -> int:
                 friction_puts=lambda: [m for _, m in friction.drain() if isinstance(m, FrictionPut)],
                 publish_stats=node.put,
                 rejected_elsewhere=lambda: sum(friction.rejected.values()),
+                # In CAN mode the states travel as frames: mirror them on Zenoh for the
+                # dashboard and the recorder (observers only; the loop runs on the bus).
+                mirror_state=node.put if Transport(args.transport) is Transport.CAN else None,
                 options=options,
             )
             _log.info(

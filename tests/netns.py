@@ -112,3 +112,58 @@ def multicast_host(log_dir: Path, host: str = "can") -> Iterator[MulticastHost]:
         yield made
     if made.namespace in existing_test_namespaces():
         raise RuntimeError(f"the namespace {made.namespace} was left behind")
+
+
+# -- a probe run inside a namespace: python -m tests.netns faults -------------------------
+
+
+def _faults_probe() -> int:
+    """Put faulty frames and a datagram that is no frame on the udp_multicast bus, then one
+    good command; print what the emulator's end counted (JSON)."""
+    import json
+    import time
+
+    import can
+
+    from afcbench.link.can import CanBusConfig, CanPlantLink
+    from afcbench.link.can_codec import CanCodec
+    from afcbench.messages import PlantCommand
+
+    config = CanBusConfig.of("udp_multicast")
+    delivered: list[object] = []
+    with CanPlantLink(config) as plant:
+        plant.set_listener(delivered.append)
+        foreign = can.Bus(interface="udp_multicast", channel=config.channel)
+        raw = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            good = CanCodec().encode_command(PlantCommand(t=0.25, u=-0.5, seq=2))
+            faults = [
+                can.Message(arbitration_id=0x7FF, data=bytes(8), is_extended_id=False),
+                can.Message(arbitration_id=0x110, data=good[0][1], is_extended_id=True),
+                can.Message(arbitration_id=0x110, data=b"\x01\x02\x03", is_extended_id=False),
+                can.Message(arbitration_id=0x110, is_error_frame=True),
+                can.Message(arbitration_id=0x110, is_remote_frame=True, dlc=8, is_extended_id=False),
+            ]
+            for message in faults:
+                foreign.send(message)
+            raw.sendto(b"not a python-can frame", (config.channel, 43113))
+            for state_id in CanCodec().state.ids:  # as the emulator's own frames come back
+                foreign.send(can.Message(arbitration_id=state_id, data=bytes(8), is_extended_id=False))
+            for frame_id, data in good:
+                foreign.send(can.Message(arbitration_id=frame_id, data=data, is_extended_id=False))
+            deadline = time.monotonic() + 10.0
+            while not delivered and time.monotonic() < deadline:
+                time.sleep(0.01)
+            time.sleep(0.2)
+            print(json.dumps({"rejected": dict(plant.rejected), "echoes": plant.can_counters().echoes,
+                              "delivered": [repr(m) for m in delivered]}))
+        finally:
+            raw.close()
+            foreign.shutdown()
+    return 0
+
+
+if __name__ == "__main__":
+    if sys.argv[1:] != ["faults"]:
+        raise SystemExit("usage: python -m tests.netns faults  (inside a namespace made by multicast_host)")
+    raise SystemExit(_faults_probe())

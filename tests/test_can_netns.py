@@ -120,6 +120,15 @@ def test_a_lost_bus_trips_the_watchdog_is_reported_and_both_ends_carry_on_when_i
     assert last["watchdog_faults"] >= 1 and not last["fault"]
 
 
+def test_faults_on_a_real_udp_multicast_bus_are_counted_and_never_decoded(host: MulticastHost) -> None:
+    probe = host.hosts.run(host.host, "faults", [sys.executable, "-m", "tests.netns", "faults"], cwd=ROOT)
+    assert probe.wait(60) == 0, probe.log.read_text()
+    result = json.loads(probe.log.read_text().strip().splitlines()[-1])
+    assert result["rejected"] == {"unknown-id": 2, "dlc": 1, "error-frame": 1, "remote-frame": 1, "malformed": 1}
+    assert result["echoes"] == 3
+    assert result["delivered"] == ["PlantCommand(t=0.25, u=-0.5, seq=2)"]
+
+
 def test_bench_loop_creates_and_deletes_its_own_namespace(tmp_path: Path) -> None:
     skip_unless_netns()
     done = subprocess.run(

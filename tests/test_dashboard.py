@@ -584,6 +584,12 @@ def test_the_page_is_drawn_and_refreshes_at_the_plot_rate(
     before = position.screenshot()
     time.sleep(1.0)
     assert position.screenshot() != before  # the sliding window moved
+    # every chart shows the newest data: its x scale is the window, [-10 s, 0] (viser keeps
+    # x bounds relative to the data's extent, which drifted while the extent slid)
+    for _ in range(3):
+        time.sleep(1.0)
+        bounds = sorted(page.evaluate(CHART_X_BOUNDS))  # [x min, x max, newest x] of each chart
+        assert bounds == [[-120.0, 0.0, 0.0]] + [[-10.0, 0.0, 0.0]] * 4, bounds  # latency: 120 s
     match = poll(lambda: re.search(r"plots (\d+\.\d) Hz", page.inner_text("body")), timeout_s=10.0,
                  what="the refresh-rate readout")
     server_hz = float(match.group(1))
@@ -592,6 +598,9 @@ def test_the_page_is_drawn_and_refreshes_at_the_plot_rate(
     print(f"\nplot refresh: {server_hz} Hz sent by the dashboard, {browser_hz:.1f} Hz drawn by the browser")
     assert browser_hz > 1.0  # a frozen chart would be 0
 
+
+CHART_X_BOUNDS = """() => Object.values(window.__viserTestpoints.uplots).map(({chart}) =>
+  [chart.scales.x.min, chart.scales.x.max, chart.data[0][chart.data[0].length - 1]])"""
 
 CANVAS_CHANGES_PER_S = """() => new Promise(resolve => {
   const canvas = document.querySelector('.uplot canvas');

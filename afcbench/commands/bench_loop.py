@@ -107,6 +107,7 @@ def _measure(args: argparse.Namespace, *, link_words: list[str]) -> dict[str, An
     def cli(*words: str) -> list[str]:
         return [sys.executable, "-m", "afcbench.cli", "-q", *words]
 
+    cpu_before = _children_cpu_s()
     with tempfile.TemporaryDirectory() as tmp:
         emulator_json = Path(tmp) / "emulator.json"
         controller_json = Path(tmp) / "controller.json"
@@ -128,6 +129,7 @@ def _measure(args: argparse.Namespace, *, link_words: list[str]) -> dict[str, An
             raise TransportError(f"the emulator wrote no figures (exit code {emulator.returncode})")
         emulator_totals = json.loads(emulator_json.read_text())
         controller_totals = json.loads(controller_json.read_text()) if controller_json.exists() else {}
+    cpu_s = _children_cpu_s() - cpu_before
     transport = Transport(link_words[1])
     return {
         "benchmark": "loop",
@@ -148,8 +150,18 @@ def _measure(args: argparse.Namespace, *, link_words: list[str]) -> dict[str, An
         "rejected": emulator_totals["rejected"],
         "controller_compute_p50_us": controller_totals.get("latency_p50_us"),
         "controller_compute_p99_us": controller_totals.get("latency_p99_us"),
+        "cpu_us_per_sample_all_processes": round(1e6 * cpu_s / max(emulator_totals["samples"], 1), 1),
         "targets": _TARGETS[transport],
     }
+
+
+def _children_cpu_s() -> float:
+    """CPU seconds (user + system) of this process's finished children: router, controller
+    and emulator together, once they are reaped."""
+    import resource
+
+    usage = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return usage.ru_utime + usage.ru_stime
 
 
 def add_parser(benches: Any, *, run: Callable[[argparse.Namespace], int]) -> None:
