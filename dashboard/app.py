@@ -150,8 +150,8 @@ class DashboardApp:
         with gui.add_folder("Status"):
             self.status = gui.add_markdown("_waiting for the bench ..._")
         plots_panel = gui.add_panel()
-        with plots_panel.add_tab("Plots"):
-            self.plots = Plots(self.server, input_unit=brake.unit)
+        self.plots = Plots(self.server, container=plots_panel.add_tab("Plots"), input_unit=brake.unit,
+                           window_s=window_s)
         plots_panel.dock_left()
         plots_panel.set_width(560)
         self.scene: BenchScene = make_scene(self.server, model=scenario.plant.model, friction_max=brake.maximum,
@@ -230,10 +230,10 @@ class DashboardApp:
         self.controls.tick()
         if not self.server.get_clients():
             return  # nothing to draw for; a browser that connects gets the next frame
-        window_s = float(self.window.value)
-        trace = self.model.trace(window_s)
+        self.plots.set_window(float(self.window.value))  # here, not in a callback: one thread draws
+        trace = self.model.trace(self.plots.window_s)
         with self.server.atomic():
-            self.plots.update(trace, self.model, window_s=window_s)
+            self.plots.update(trace, self.model)
             state = self.model.state
             if state is not None:
                 telemetry = self.model.telemetry

@@ -9,13 +9,15 @@ The x axis is time relative to the newest sample (0 = now), over exactly the win
 viser's chart keeps the user's zoom by re-applying the x bounds *relative to the data's
 extent* after each update, and on a browser that draws slowly that bookkeeping drifts
 when the extent slides (the newest data ended up off the right edge). A fixed extent
-[-window, 0] cannot drift; while less than a window of data exists, the oldest sample
-is repeated at -window.
+[-window, 0] cannot drift, so each chart keeps one extent for its life (a new window
+builds new charts); while less than a window of data exists, the oldest sample is
+repeated at -window.
 """
 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 import viser
@@ -62,64 +64,83 @@ def _hold(points: Sequence[StatsPoint], x: np.ndarray, field: str) -> np.ndarray
 
 
 class Plots:
-    """The charts, added to the current GUI container of ``server``."""
+    """The charts, in the GUI container ``container`` (a tab of a panel) of ``server``.
 
-    def __init__(self, server: viser.ViserServer, *, input_unit: str, max_points: int = 400) -> None:
+    The x extent of each chart is fixed for its lifetime, from its placeholder data on:
+    :meth:`set_window` rebuilds the charts rather than changing it (see the module doc).
+    """
+
+    def __init__(
+        self,
+        server: viser.ViserServer,
+        *,
+        container: Any,
+        input_unit: str,
+        window_s: float,
+        max_points: int = 400,
+    ) -> None:
         self.max_points = max_points
-        gui = server.gui
-        # A chart created with no points never draws the data it is given later (viser
-        # 1.1 / uPlot): start each with two placeholder points, replaced by the first frame.
-        empty = np.array([0.0, 1.0])
-        common = {"scales": _NO_TIME, "height": _PLOT_HEIGHT, "legend": {"show": True}}
-        self.position = gui.add_uplot(
-            (empty, empty, empty),
-            (_X, _series("reference [rad]", _GREY, dash=(6.0, 4.0)), _series("position [rad]", _BLUE)),
-            title="Position and reference", **common,
-        )
-        self.error = gui.add_uplot(
-            (empty, empty), (_X, _series("error e [rad]", _RED)), title="Error", **common,
-        )
-        self.action = gui.add_uplot(
-            (empty, empty, empty, empty),
-            (
-                _X,
-                _series(f"nominal u [{input_unit}]", _BLUE),
-                _series(f"compensation w [{input_unit}]", _ORANGE, width=2.0),
-                _series("total u_c", _GREY, width=1.0, dash=(3.0, 3.0)),
-            ),
-            title="Compensation action", **common,
-        )
-        self.kc = gui.add_uplot(
-            (empty, empty, empty),
-            (_X, _series("kc (true)", _GREY, width=2.0, dash=(6.0, 4.0)), _series("kc_hat", _GREEN, width=2.0)),
-            title="Friction estimate", **common,
-        )
-        self.latency = gui.add_uplot(
-            (empty, empty, empty),
-            (
-                _X,
-                _series("emulator p99 [µs]", _PURPLE),
-                _series("controller p99 [µs]", _ORANGE),
-            ),
-            title="Loop latency (bench/stats)", **common,
-        )
+        self._server = server
+        self._container = container
+        self._input_unit = input_unit
+        self.window_s = window_s
+        self._charts: list[viser.GuiUplotHandle] = []
         self._last_t: float | None = None
         self._last_stats: tuple[float, ...] = ()
         self.frames = 0
         """Chart updates sent (the refresh-rate readout counts these)."""
+        self._build()
 
-    def update(self, trace: Trace, model: BenchModel, *, window_s: float) -> None:
+    def _build(self) -> None:
+        # A chart created with no points never draws the data it is given later (viser
+        # 1.1 / uPlot), and one whose x extent changes may drift: start each with two
+        # placeholder points spanning exactly the extent its data will have.
+        gui = self._server.gui
+        unit = self._input_unit
+
+        def chart(title: str, span: float, *series: uplot.Series) -> viser.GuiUplotHandle:
+            x = np.array([-span, 0.0])
+            data = (x, *(np.zeros(2) for _ in series))
+            return gui.add_uplot(data, (_X, *series), title=title, scales=_NO_TIME, height=_PLOT_HEIGHT,
+                                 legend={"show": True})
+
+        w = self.window_s
+        with self._container:
+            self.position = chart("Position and reference", w, _series("reference [rad]", _GREY, dash=(6.0, 4.0)),
+                                  _series("position [rad]", _BLUE))
+            self.error = chart("Error", w, _series("error e [rad]", _RED))
+            self.action = chart("Compensation action", w, _series(f"nominal u [{unit}]", _BLUE),
+                                _series(f"compensation w [{unit}]", _ORANGE, width=2.0),
+                                _series("total u_c", _GREY, width=1.0, dash=(3.0, 3.0)))
+            self.kc = chart("Friction estimate", w, _series("kc (true)", _GREY, width=2.0, dash=(6.0, 4.0)),
+                            _series("kc_hat", _GREEN, width=2.0))
+            self.latency = chart("Loop latency (bench/stats)", LATENCY_SPAN_S, _series("emulator p99 [µs]", _PURPLE),
+                                 _series("controller p99 [µs]", _ORANGE))
+        self._charts = [self.position, self.error, self.action, self.kc, self.latency]
+        self._last_t = None
+        self._last_stats = ()
+
+    def set_window(self, window_s: float) -> None:
+        """Show ``window_s`` seconds from now on (the charts are rebuilt)."""
+        if window_s == self.window_s:
+            return
+        for handle in self._charts:
+            handle.remove()
+        self.window_s = window_s
+        self._build()
+
+    def update(self, trace: Trace, model: BenchModel) -> None:
         """Send the window ``trace`` (and the stats history) if anything changed; an empty
         trace leaves the charts as they are."""
         newest = float(trace.t[-1]) if len(trace) else None
         if newest is not None and newest != self._last_t:  # (an empty update would blank a chart)
             self._last_t = newest
             view = trace.decimated(self.max_points)
-            x = view.t - newest
-            self.position.data = _pinned(x, window_s, view.reference, view.position)
-            self.error.data = _pinned(x, window_s, view.error)
-            self.action.data = _pinned(x, window_s, view.u_nominal, view.compensation, view.u)
-            self.kc.data = _pinned(x, window_s, view.kc, view.kc_hat)
+            x, w = view.t - newest, self.window_s
+            self.position.data = _pinned(x, w, view.reference, view.position)
+            self.error.data = _pinned(x, w, view.error)
+            self.action.data = _pinned(x, w, view.u_nominal, view.compensation, view.u)
+            self.kc.data = _pinned(x, w, view.kc, view.kc_hat)
             self.frames += 1
         self._update_latency(model)
 

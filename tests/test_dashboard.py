@@ -513,7 +513,11 @@ def test_browsers_share_the_controls_and_a_reconnect_leaves_the_loop_alone(
 ) -> None:
     first, second = open_dashboard(new_page(), dashboard.url), open_dashboard(new_page(), dashboard.url)
     set_number(first, "Friction kc", "3.5")
-    poll(lambda: slider_value(second, "Friction kc") == 3.5, timeout_s=20.0, what="the second browser's slider")
+    try:
+        poll(lambda: slider_value(second, "Friction kc") == 3.5, timeout_s=20.0, what="the second browser's slider")
+    except AssertionError as err:
+        raise AssertionError(f"{err}: it shows {slider_value(second, 'Friction kc')}, the first browser "
+                             f"{slider_value(first, 'Friction kc')}, the plant {probe.states.last().friction_level}") from None
     windows: dict[str, list[BenchStats]] = {}
     with idle_priority():  # the browsers stand for remote ones while the loop is measured
         start = len(probe.stats.snapshot())

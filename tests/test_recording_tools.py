@@ -405,9 +405,11 @@ def test_report_plots_live_recordings_against_t_and_reads_cut_off_files(
         fig = figure([live, cut])
     xmax = max(float(np.max(line.get_xdata())) for ax in fig.axes for line in ax.lines if len(line.get_xdata()))
     assert xmax == pytest.approx(3.499)  # plant time t in s, not a wall-clock log time
-    with pytest.warns(TruncatedRecordingWarning, match="cut.mcap is truncated"):
-        code, _out, _err = run_cli(capsys, "report", str(live), str(cut), "--out", str(tmp_path / "fig.png"))
+    # Through the CLI, the warning is one line on stderr.
+    code, _out, err = run_cli(capsys, "report", str(live), str(cut), "--out", str(tmp_path / "fig.png"))
     assert code == 0 and (tmp_path / "fig.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    warning_lines = [line for line in err.splitlines() if "cut.mcap is truncated" in line]
+    assert len(warning_lines) == 1 and warning_lines[0].startswith("afcbench report: warning:")
 
 
 # -- replay ----------------------------------------------------------------------------------

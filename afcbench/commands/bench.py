@@ -100,7 +100,7 @@ def _bench_sweep(args: argparse.Namespace) -> dict[str, Any]:
         "batch_wall_s": round(batch.wall_time_s, 3),
         "batch_run_steps_per_s": round(batch.run_steps_per_s),
         "scalar_steps_per_s": round(scalar.steps_per_s),
-        "ratio": round(batch.run_steps_per_s / scalar.steps_per_s, 2),
+        "ratio": round(batch.run_steps_per_s / scalar.steps_per_s, 4),
         "first_variant_iae_batch": first.iae,
         "first_variant_iae_scalar": scalar.iae,
         "load_average_1min": round(load_before, 2),

@@ -94,13 +94,15 @@ def _dump_threads_on_sigusr1() -> bool:
 
 
 def _register_record(subparsers: Any) -> None:
+    from afcbench.link.factory import add_link_arguments
     from afcbench.node import add_node_arguments
 
     parser = subparsers.add_parser(
         "record",
         help="record every message of a bench to MCAP",
         description="Record every message of a bench's Zenoh keys into an MCAP file "
-        "(SPEC §6 topics, plus /reference). SIGINT/SIGTERM finish the file properly.",
+        "(SPEC §6 topics, plus /reference). With --transport can, also the raw frames of the bench's "
+        "CAN bus on /can/frames and the plant/command they carry. SIGINT/SIGTERM finish the file properly.",
     )
     parser.add_argument("scenario", nargs="?", default=None, metavar="SCENARIO",
                         help="the scenario the bench runs, written into the file's metadata (a file or "
@@ -124,6 +126,7 @@ def _register_record(subparsers: Any) -> None:
     parser.add_argument("--queue", type=int, default=100_000, metavar="N",
                         help="messages the receive queue holds before it drops (and counts) (default 100000)")
     add_node_arguments(parser)
+    add_link_arguments(parser)
     parser.set_defaults(func=_run_record)
 
 
@@ -149,6 +152,7 @@ def _scenario_metadata(args: argparse.Namespace) -> dict[str, dict[str, str]]:
 
 
 def _run_record(args: argparse.Namespace) -> int:
+    from afcbench.link.factory import Transport, can_bus_config, check_link_arguments
     from afcbench.node import stop_on_signals
     from afcbench.recording.recorder import Recorder, RecorderOptions
     from afcbench.zenoh_config import Mode, config_from_args, open_session
@@ -157,6 +161,7 @@ def _run_record(args: argparse.Namespace) -> int:
         raise RecordingError("--pre and --post need --trigger")
     if args.queue < 1:
         raise RecordingError(f"--queue must be >= 1, got {args.queue}")
+    check_link_arguments(args)
     options = RecorderOptions(
         out=args.out,
         bench=args.bench,
@@ -168,6 +173,7 @@ def _run_record(args: argparse.Namespace) -> int:
         post_s=5.0 if args.post is None else args.post,
         queue_capacity=args.queue,
         metadata=_scenario_metadata(args),
+        can_bus=can_bus_config(args) if Transport(args.transport) is Transport.CAN else None,
     )
     config = config_from_args(args, Mode.CLIENT)
     stop = threading.Event()
@@ -232,21 +238,33 @@ def _run_recover(args: argparse.Namespace) -> int:
 def _register_export(subparsers: Any) -> None:
     parser = subparsers.add_parser(
         "export",
-        help="one CSV per topic (and run) of a recording",
-        description="Export a recording to CSV: one file per topic and run, flat columns.",
+        help="one CSV per topic (and run) of a recording; its CAN frames as a CAN log",
+        description="Export a recording to CSV (one file per topic and run, flat columns) and/or its "
+        "/can/frames (recorded with --transport can) to a python-can .asc or .blf log.",
     )
     parser.add_argument("recording", type=Path, metavar="F.mcap")
-    parser.add_argument("--csv", required=True, type=Path, metavar="DIR", help="folder for the CSV files")
+    parser.add_argument("--csv", type=Path, default=None, metavar="DIR",
+                        help="folder for the CSV files (needed unless --can-log is given)")
+    parser.add_argument("--can-log", type=Path, default=None, metavar="F.asc|F.blf",
+                        help="write the recording's /can/frames to this Vector ASC or BLF log")
     parser.add_argument("--run", action="append", default=None, metavar="LABEL",
                         help="only this run (repeatable; default: every run)")
     parser.set_defaults(func=_run_export)
 
 
 def _run_export(args: argparse.Namespace) -> int:
-    from afcbench.recording.export import export_csv
+    from afcbench.recording import open_recording
+    from afcbench.recording.export import export_can_log, export_csv
 
+    if args.csv is None and args.can_log is None:
+        raise RecordingError("say what to export: --csv DIR and/or --can-log F.asc|F.blf")
     with one_line_warnings("export"):
-        files = export_csv(args.recording, args.csv, runs=args.run)
+        recording = open_recording(args.recording)
+        if args.can_log is not None:
+            frames = export_can_log(recording, args.can_log, runs=args.run)
+        files = export_csv(recording, args.csv, runs=args.run) if args.csv is not None else []
+    if args.can_log is not None:
+        print(f"{args.can_log}\t{frames} frames")
     for exported in files:
         print(f"{exported.path}\t{exported.rows} rows")
     return 0

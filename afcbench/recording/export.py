@@ -9,6 +9,9 @@ JSON text. File names: the topic without its leading slash, ``/`` replaced by ``
 run (``DIR/<run>/plant_state.csv``, the run label with characters other than letters,
 digits, ``.``, ``-``, ``_`` and ``=`` replaced by ``_``); a file with one run writes
 straight into ``DIR``.
+
+:func:`export_can_log` writes a recording's ``/can/frames`` (CAN mode) to a python-can
+``.asc`` / ``.blf`` log, the frames of the selected runs in ``log_time`` order.
 """
 
 from __future__ import annotations
@@ -21,10 +24,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from afcbench.errors import RecordingError
+from afcbench import messages
+from afcbench.errors import MessageError, RecordingError
 from afcbench.recording.reader import Recording, open_recording
 
-__all__ = ["ExportedFile", "csv_name", "export_csv", "format_cell"]
+__all__ = ["ExportedFile", "csv_name", "export_can_log", "export_csv", "format_cell"]
 
 logger = logging.getLogger(__name__)
 
@@ -112,3 +116,31 @@ def _write_topic(recording: Recording, topic: str, run: str, path: Path) -> Expo
     except OSError as err:
         raise RecordingError(f"cannot write {path}: {err}") from err
     return ExportedFile(path, topic, run, len(rows), ("log_time_ns", "publish_time_ns", *columns))
+
+
+def export_can_log(
+    recording: Recording | str | Path, path: str | Path, *, runs: list[str] | None = None
+) -> int:
+    """Write the ``/can/frames`` of ``recording`` (every run, or ``runs``) to ``path``
+    (``.asc`` or ``.blf``) in ``log_time`` order; return how many frames. A recording
+    without frames is an error, and no log is written."""
+    from afcbench.link.can_log import write_can_log  # python-can: only for a CAN log
+    from afcbench.link.can_tap import CAN_FRAMES_TOPIC
+
+    if not isinstance(recording, Recording):
+        recording = open_recording(recording)
+    selected = recording.runs if not runs else runs
+    timed: list[tuple[int, bytes]] = []
+    for run in selected:
+        recording.run_label(run)  # an unknown run is an error
+        if CAN_FRAMES_TOPIC in recording.topics(run):
+            log_times, _publish_times = recording.times(CAN_FRAMES_TOPIC, run=run)
+            timed += zip(log_times.tolist(), recording.payloads(CAN_FRAMES_TOPIC, run=run))
+    if not timed:
+        raise RecordingError(f"{recording.path} has no {CAN_FRAMES_TOPIC} (not recorded with --transport can)")
+    timed.sort(key=lambda item: item[0])  # stable: frames of one log_time keep their file order
+    try:
+        frames = [messages.decode(messages.CanFrame, payload) for _log_time, payload in timed]
+    except MessageError as err:
+        raise RecordingError(f"{recording.path}: a {CAN_FRAMES_TOPIC} message is not a CAN frame: {err}") from err
+    return write_can_log(frames, path)

@@ -10,6 +10,14 @@ least every ``flush_interval_s`` (0.5 s), so a recorder killed with ``kill -9`` 
 most about that much; a stop request (SIGINT/SIGTERM in the CLI) finishes the file
 properly.
 
+In CAN mode (``can_bus`` set, ``afcbench record --transport can``) a
+:class:`~afcbench.link.can_tap.CanTap` listens on the bench's bus too: every raw frame goes
+on ``/can/frames`` (a :class:`~afcbench.messages.CanFrame`, ``publish_time`` the bus's
+timestamp) and the ``plant/command`` decoded from the frames on ``/plant/command``, through
+the same bounded queue and drop accounting as Zenoh's samples. The ``plant/state`` decoded
+from the bus is not written: the emulator mirrors its states on Zenoh in CAN mode, and
+``/plant/state`` comes from there (once).
+
 Every file ends with a ``recorder`` metadata record (JSON values): ``messages`` written
 and ``received`` per topic, ``gaps`` per topic, ``seq`` (first/last/step/gaps/restarts
 per topic), ``dropped`` per topic, ``rejected`` per topic and kind, the queue's capacity
@@ -27,7 +35,7 @@ from collections import Counter, deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import zenoh
 
@@ -40,6 +48,10 @@ from afcbench.recording.split import SplitWriter
 from afcbench.recording.trigger import parse_trigger
 from afcbench.recording.window import MessageSink, TriggeredSink
 from afcbench.recording.writer import RecordingWriter, versions
+
+if TYPE_CHECKING:
+    from afcbench.link.can import CanBusConfig
+    from afcbench.link.can_tap import CanTap
 
 __all__ = ["Recorder", "RecorderOptions", "RecordingSummary", "session_metadata"]
 
@@ -71,6 +83,9 @@ class RecorderOptions:
     flush_interval_s: float = 0.5
     metadata: dict[str, dict[str, str]] = field(default_factory=dict)
     """extra metadata records (e.g. ``scenario``, ``parameters``) for every file"""
+    can_bus: CanBusConfig | None = None
+    """the bench's CAN bus (``--transport can``): also record ``/can/frames`` and the
+    ``/plant/command`` carried on it (see the module docstring)"""
 
     def __post_init__(self) -> None:
         validate_bench_id(self.bench)
@@ -156,6 +171,14 @@ class _Intake:
 
         return on_sample
 
+    def put(self, topic: str, payload: bytes, log_time: int, publish_time: int | None) -> None:
+        """Enqueue one item, or count it as dropped when the queue is full (the CAN tap's side)."""
+        if len(self.queue) >= self.capacity:
+            with self._lock:
+                self.dropped[topic] += 1
+            return
+        self.queue.append((topic, payload, log_time, publish_time))
+
     def counts(self) -> tuple[Counter[str], Counter[str]]:
         with self._lock:
             return Counter(self.dropped), Counter(self.not_put)
@@ -203,6 +226,11 @@ class Recorder:
         self._stop_reason = "stopped"
         self._closing = False
         self._window: TriggeredSink | None = None
+        self._tap: CanTap | None = None
+        if options.can_bus is not None:
+            from afcbench.link.can_tap import CAN_FRAMES_TOPIC
+
+            self._classes[CAN_FRAMES_TOPIC] = messages.CanFrame
 
     # -- the file side ------------------------------------------------------------------
 
@@ -252,6 +280,9 @@ class Recorder:
             "queue_capacity": str(self.options.queue_capacity),
             "queue_high_water": str(self._high_water),
         }
+        if self._tap is not None:  # the tap's session totals: frames seen, and not decodable
+            record["can_frames"] = str(self._tap.frames)
+            record["can_rejected"] = json.dumps(self._tap.rejected)
         writer.add_metadata("recorder", record)
         self._written.update(writer.counts)
         if self._window is not None:
@@ -277,7 +308,10 @@ class Recorder:
             self._rejected[key] += 1
             self._file_rejected[key] += 1
             return
-        sink.add(message, log_time_ns=log_time, publish_time_ns=publish_time)
+        if isinstance(message, messages.CanFrame):
+            sink.add(message, log_time_ns=log_time, publish_time_ns=publish_time, topic=topic)
+        else:
+            sink.add(message, log_time_ns=log_time, publish_time_ns=publish_time)
         self._received[topic] += 1
         self._file_received[topic] += 1
         if topic in SEQ_TOPICS:
@@ -311,6 +345,22 @@ class Recorder:
             raise TransportError(f"cannot subscribe to bench {self.options.bench}: {err}") from err
         return subscribers
 
+    def _open_tap(self, config: CanBusConfig) -> CanTap:
+        """Listen on the bench's CAN bus: raw frames and decoded commands into the queue."""
+        from afcbench.link.can_tap import CAN_FRAMES_TOPIC, CanTap
+
+        put = self._intake.put
+        command_topic = Key.COMMAND.topic
+
+        def on_frame(frame: messages.CanFrame) -> None:
+            put(CAN_FRAMES_TOPIC, messages.encode(frame), time.time_ns(), round(frame.timestamp * 1e9))
+
+        def on_message(message: Any, last: messages.CanFrame) -> None:
+            if isinstance(message, messages.PlantCommand):  # plant/state: mirrored on Zenoh
+                put(command_topic, messages.encode(message), time.time_ns(), round(last.timestamp * 1e9))
+
+        return CanTap(config, on_frame=on_frame, on_message=on_message)
+
     def run(
         self, stop_event: threading.Event, *, ready: Callable[[list[Path]], None] | None = None
     ) -> RecordingSummary:
@@ -325,6 +375,8 @@ class Recorder:
         token = None
         try:
             subscribers = self._subscribe()
+            if self.options.can_bus is not None:
+                self._tap = self._open_tap(self.options.can_bus)
             token = declare_alive(self.session, self.options.bench, ROLE)
             logger.debug("recording bench %s into %s", self.options.bench, files.writer.path)
             if ready is not None:
@@ -349,6 +401,8 @@ class Recorder:
         except OSError as err:  # a full disk, a removed folder
             raise RecordingError(f"cannot write {files.writer.path}: {err}") from err
         finally:
+            if self._tap is not None:
+                self._tap.close()
             _undeclare([*subscribers, *([token] if token is not None else [])])
             time.sleep(_UNDECLARE_SETTLE_S)  # a callback running at undeclare time finishes
             try:

@@ -113,11 +113,16 @@ class SplitWriter:
         return len(self.paths) - 1
 
     def add(
-        self, message: msgspec.Struct, *, log_time_ns: int, publish_time_ns: int | None = None
+        self,
+        message: msgspec.Struct,
+        *,
+        log_time_ns: int,
+        publish_time_ns: int | None = None,
+        topic: str | None = None,
     ) -> None:
         if self.split:
             self._maybe_rotate(log_time_ns)
-        self.writer.add(message, log_time_ns=log_time_ns, publish_time_ns=publish_time_ns)
+        self.writer.add(message, log_time_ns=log_time_ns, publish_time_ns=publish_time_ns, topic=topic)
 
     def _maybe_rotate(self, log_time_ns: int) -> None:
         due = self._size_reached

@@ -31,10 +31,16 @@ MAX_WINDOWS_LISTED = 10_000
 
 
 class MessageSink(Protocol):
-    """Where recorded messages go (a :class:`RecordingWriter` or a rotating set of files)."""
+    """Where recorded messages go (a :class:`RecordingWriter` or a rotating set of files).
+    ``topic`` is given for a message without a Zenoh key (``/can/frames``), else None."""
 
     def add(
-        self, message: msgspec.Struct, *, log_time_ns: int, publish_time_ns: int | None = None
+        self,
+        message: msgspec.Struct,
+        *,
+        log_time_ns: int,
+        publish_time_ns: int | None = None,
+        topic: str | None = None,
     ) -> None: ...
 
 
@@ -58,7 +64,7 @@ class TriggeredSink:
         self.trigger = trigger
         self.pre_ns = round(pre_s * NS_PER_S)
         self.post_ns = round(post_s * NS_PER_S)
-        self._ring: deque[tuple[msgspec.Struct, int, int | None]] = deque()
+        self._ring: deque[tuple[msgspec.Struct, int, int | None, str | None]] = deque()
         self._capacity = ring_capacity
         self._until: int | None = None
         self.windows: list[list[int]] = []
@@ -71,13 +77,18 @@ class TriggeredSink:
         """messages lost from a pre-trigger window because the ring was full"""
 
     def add(
-        self, message: msgspec.Struct, *, log_time_ns: int, publish_time_ns: int | None = None
+        self,
+        message: msgspec.Struct,
+        *,
+        log_time_ns: int,
+        publish_time_ns: int | None = None,
+        topic: str | None = None,
     ) -> None:
-        topic = type(message)._key.topic  # type: ignore[attr-defined]
-        if self.trigger.observe(topic, message):
+        watched = topic if topic is not None else type(message)._key.topic  # type: ignore[attr-defined]
+        if self.trigger.observe(watched, message):
             self._event(log_time_ns)
         if self._until is not None and log_time_ns <= self._until:
-            self._write(message, log_time_ns, publish_time_ns)
+            self._write(message, log_time_ns, publish_time_ns, topic)
             return
         ring = self._ring
         start = log_time_ns - self.pre_ns
@@ -87,7 +98,7 @@ class TriggeredSink:
         if len(ring) >= self._capacity:
             ring.popleft()
             self.pre_truncated += 1
-        ring.append((message, log_time_ns, publish_time_ns))
+        ring.append((message, log_time_ns, publish_time_ns, topic))
 
     def _event(self, log_time_ns: int) -> None:
         self.events += 1
@@ -95,9 +106,9 @@ class TriggeredSink:
         end = log_time_ns + self.post_ns
         ring = self._ring
         while ring:  # empty while a window is open
-            message, log_time, publish_time = ring.popleft()
+            message, log_time, publish_time, topic = ring.popleft()
             if log_time >= start:
-                self._write(message, log_time, publish_time)
+                self._write(message, log_time, publish_time, topic)
             else:
                 self.discarded += 1
         if self._until is not None and start <= self._until:  # overlaps the last window
@@ -108,8 +119,13 @@ class TriggeredSink:
         self.windows.append([start, end])
         logger.debug("trigger %r: window from %d ns", self.trigger.text, start)
 
-    def _write(self, message: msgspec.Struct, log_time_ns: int, publish_time_ns: int | None) -> None:
-        self._sink.add(message, log_time_ns=log_time_ns, publish_time_ns=publish_time_ns)
+    def _write(
+        self, message: msgspec.Struct, log_time_ns: int, publish_time_ns: int | None, topic: str | None
+    ) -> None:
+        if topic is None:
+            self._sink.add(message, log_time_ns=log_time_ns, publish_time_ns=publish_time_ns)
+        else:
+            self._sink.add(message, log_time_ns=log_time_ns, publish_time_ns=publish_time_ns, topic=topic)
         self.written += 1
 
     def metadata(self) -> dict[str, str]:

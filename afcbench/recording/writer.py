@@ -190,11 +190,14 @@ class RecordingWriter:
 
     def _message_channel(self, cls: type, topic: str | None, run: str | None) -> _Channel:
         self._check_open()
-        key = getattr(cls, "_key", None)
-        if key is None:
-            raise RecordingError(f"{cls.__name__} is not an afcbench message; use add_raw")
+        channel_topic = topic
+        if channel_topic is None:
+            key = getattr(cls, "_key", None)
+            if key is None:
+                raise RecordingError(f"{cls.__name__} has no Zenoh key: give its topic (or use add_raw)")
+            channel_topic = key.topic
         schema_name = f"afcbench.{cls.__name__}"
-        channel = self._register(topic or key.topic, schema_name, lambda: json_schema(cls), run)
+        channel = self._register(channel_topic, schema_name, lambda: json_schema(cls), run)
         self._channels[(cls, topic, run)] = channel
         return channel
 
