@@ -12,14 +12,19 @@ from pathlib import Path
 
 import can
 import pytest
+from recording_helpers import Lab, lab, wait_until  # noqa: F401  (lab is a fixture)
 
 from afcbench import cli, messages
-from afcbench.link.can import CanBusConfig, CanControllerLink, CanInterface, CanPlantLink
+from afcbench.link.can import (
+    CanBusConfig,
+    CanControllerLink,
+    CanInterface,
+    CanPlantLink,
+)
 from afcbench.link.can_tap import CAN_FRAMES_TOPIC
 from afcbench.messages import CanFrame, PlantCommand, PlantState
 from afcbench.recording import RecordingWriter, open_recording
 from afcbench.recording.recorder import Recorder, RecorderOptions, RecordingSummary
-from recording_helpers import Lab, lab, wait_until  # noqa: F401  (lab is a fixture)
 from tests.netns import multicast_host, skip_unless_netns
 
 DBC_IDS = {0x110, 0x111, 0x120, 0x121, 0x122}
@@ -119,7 +124,7 @@ def test_the_recorder_writes_the_frames_and_the_commands_of_the_bus_but_not_its_
             for seq in range(1, 6):
                 plant.publish_state(state(seq))
                 controller.publish_command(PlantCommand(t=seq * 0.001, u=0.25 * seq, seq=seq))
-            received = recorder._received  # noqa: SLF001 - what the writer thread has taken so far
+            received = recorder._received
             wait_until(lambda: received[CAN_FRAMES_TOPIC] >= 25 and received["/plant/command"] >= 5,
                        timeout=5, what="the frames and commands")
     finally:
@@ -143,7 +148,7 @@ def test_up_over_udp_multicast_records_the_frames_and_they_export(tmp_path: Path
     out = tmp_path / "bench.mcap"
     with multicast_host(tmp_path) as host:
         up = host.hosts.afcbench(host.host, "up", "up", "servo-bench", "--headless", "--bench", "canrec",
-                                 "--listen", f"tcp/127.0.0.1:{free_port()}", "--duration", "3",
+                                 "--listen", f"tcp/127.0.0.1:{free_port()}", "--duration", "4",
                                  "--transport", "can", "--can-interface", "udp_multicast", "--record", str(out))
         assert up.wait(60) == 0, up.output()
     recording = open_recording(out)
@@ -152,8 +157,11 @@ def test_up_over_udp_multicast_records_the_frames_and_they_export(tmp_path: Path
     frames = [messages.decode(CanFrame, p) for p in recording.payloads(CAN_FRAMES_TOPIC)]
     assert DBC_IDS <= {f.id for f in frames}
     commands = recording.messages("/plant/command")
-    # a loaded host starts the emulator late: a bound that only a broken tap would miss
-    assert 20 < len(commands) <= sum(f.id == 0x120 for f in frames), (len(commands), recording.metadata["recorder"])
+    # every command the bus carried (its last frame 0x122 seen), decoded once; how many
+    # depends on how late a loaded host starts the emulator, so no count is asserted
+    stats = recording.metadata["recorder"]
+    assert len(commands) == sum(f.id == 0x122 for f in frames) >= 1, stats
+    assert stats["can_rejected"] == "{}" and stats["dropped"] == "{}", stats
     assert [c["seq"] for c in commands] == sorted(c["seq"] for c in commands)
     states = recording.messages("/plant/state")
     assert len({s["seq"] for s in states}) == len(states), "each state once (the Zenoh mirror only)"

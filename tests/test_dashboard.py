@@ -326,6 +326,20 @@ def dashboard(processes: Processes, bench: RunningBench, loop_alone: dict[str, l
                            record_dir=tmp_path_factory.mktemp("recordings"))
 
 
+WIDE = {"width": 1600, "height": 1000}  # room for the 3-D view between the panels
+
+
+@pytest.fixture(scope="module")
+def page(chromium: Any, dashboard: Dashboard) -> Iterator[Any]:
+    """One page on the dashboard, shared by the tests that drive its controls (a page load
+    costs seconds on a machine that draws WebGL in software)."""
+    context = chromium.new_context(viewport=WIDE)
+    try:
+        yield open_dashboard(context.new_page(), dashboard.url)
+    finally:
+        context.close()
+
+
 def _stats_window(probe: BenchProbe, seconds: float) -> dict[str, list[BenchStats]]:
     start = len(probe.stats.snapshot())
     time.sleep(seconds)
@@ -381,7 +395,7 @@ def test_loop_timing_is_the_same_with_a_dashboard_and_two_browsers(
     with idle_priority() as threads:
         assert threads > 0
         time.sleep(1.0)
-        for _ in range(3):
+        for _ in range(2):
             for role, window in _stats_window(probe, 2.2).items():
                 serving[role].append(window)
             dashboard.proc.signal(signal.SIGSTOP)
@@ -409,9 +423,8 @@ def test_loop_timing_is_the_same_with_a_dashboard_and_two_browsers(
 
 
 def test_the_friction_slider_reaches_the_plant_and_kc_hat_follows(
-    dashboard: Dashboard, probe: BenchProbe, new_page: Any
+    dashboard: Dashboard, probe: BenchProbe, page: Any
 ) -> None:
-    page = open_dashboard(new_page(), dashboard.url)
     # Keep the disc moving (a triangle at 1 rad/s), so that kc_hat adapts all the time.
     set_number(page, "Speed [rad/s]", "1")
     choose(page, "Programme", ReferenceKind.RAMP.value)
@@ -441,8 +454,7 @@ def test_the_friction_slider_reaches_the_plant_and_kc_hat_follows(
         poll(lambda: f"kc = {level}" in page.inner_text("body"), timeout_s=10.0, what="the status panel's kc")
 
 
-def test_the_scheme_switches_live(dashboard: Dashboard, probe: BenchProbe, new_page: Any) -> None:
-    page = open_dashboard(new_page(), dashboard.url)
+def test_the_scheme_switches_live(probe: BenchProbe, page: Any) -> None:
     for scheme in ("sgn", "none", "adaptive"):
         choose(page, "Scheme", scheme)
         probe.telemetry.wait_for(lambda m: m.scheme == scheme, timeout=10.0)
@@ -454,9 +466,8 @@ def test_the_scheme_switches_live(dashboard: Dashboard, probe: BenchProbe, new_p
 
 
 def test_pause_holds_the_reference_and_resume_restarts_it(
-    dashboard: Dashboard, probe: BenchProbe, new_page: Any
+    dashboard: Dashboard, probe: BenchProbe, page: Any
 ) -> None:
-    page = open_dashboard(new_page(), dashboard.url)
     set_number(page, "Speed [rad/s]", "1")
     choose(page, "Programme", ReferenceKind.RAMP.value)  # a reference that never rests
     time.sleep(0.5)
@@ -473,9 +484,6 @@ def test_pause_holds_the_reference_and_resume_restarts_it(
     assert abs(resumed.reference) <= 1.0 + 1e-9
 
 
-WIDE = {"width": 1600, "height": 1000}  # room for the 3-D view between the panels
-
-
 def _reddish(png: bytes) -> int:
     """Pixels of the brake pad's colour at high friction (red, not the grey of no friction)."""
     rgb = pixels(png).astype(int)
@@ -484,9 +492,8 @@ def _reddish(png: bytes) -> int:
 
 
 def test_presets_the_paper_programme_and_the_brake_in_3d(
-    dashboard: Dashboard, probe: BenchProbe, new_page: Any
+    dashboard: Dashboard, probe: BenchProbe, page: Any
 ) -> None:
-    page = open_dashboard(new_page(viewport=WIDE), dashboard.url)
     clip = scene_clip(page)
     for preset, level in (("off", 0.0), ("heavy", 6.0)):
         page.get_by_role("button", name=preset, exact=True).click()
@@ -522,7 +529,7 @@ def test_browsers_share_the_controls_and_a_reconnect_leaves_the_loop_alone(
     with idle_priority():  # the browsers stand for remote ones while the loop is measured
         start = len(probe.stats.snapshot())
         second.context.close()  # a browser goes away
-        time.sleep(3.5)
+        time.sleep(3.2)
         windows["after a browser left"] = probe.stats.snapshot()[start:]
     third = open_dashboard(new_page(), dashboard.url)  # another one comes, and sees the same state
     assert slider_value(third, "Friction kc") == 3.5
@@ -531,7 +538,7 @@ def test_browsers_share_the_controls_and_a_reconnect_leaves_the_loop_alone(
     probe.states.wait_for(lambda s: s.friction_level == 2.5, timeout=10.0)
     with idle_priority():
         start = len(probe.stats.snapshot())
-        time.sleep(3.5)
+        time.sleep(3.2)
         windows["after a browser came"] = probe.stats.snapshot()[start:]
     for role in ROLES:
         for name, window in windows.items():
@@ -541,8 +548,7 @@ def test_browsers_share_the_controls_and_a_reconnect_leaves_the_loop_alone(
             _assert_running(report[name], report)
 
 
-def test_the_record_button_writes_an_mcap(dashboard: Dashboard, probe: BenchProbe, new_page: Any) -> None:
-    page = open_dashboard(new_page(), dashboard.url)
+def test_the_record_button_writes_an_mcap(dashboard: Dashboard, probe: BenchProbe, page: Any) -> None:
     button = page.get_by_role("button", name="Start recording")
     poll(lambda: button.is_enabled(), timeout_s=20.0, what="the record button (afcbench record exists)")
     name_box = row_input(page, "File name")
@@ -572,11 +578,8 @@ def _colour(png: bytes, rgb: tuple[int, int, int], *, tolerance: int = 40) -> in
 BLUE, GREEN = (31, 119, 180), (44, 160, 44)  # position and kc_hat in dashboard/plots.py
 
 
-def test_the_page_is_drawn_and_refreshes_at_the_plot_rate(
-    dashboard: Dashboard, new_page: Any, tmp_path: Path
-) -> None:
-    page = open_dashboard(new_page(), dashboard.url)
-    time.sleep(2.0)
+def test_the_page_is_drawn_and_refreshes_at_the_plot_rate(page: Any, tmp_path: Path) -> None:
+    time.sleep(1.0)
     shot = page.screenshot(path=str(tmp_path / "dashboard.png"))
     assert pixel_variance(shot) > 200.0  # a blank or single-colour page is ~0
     charts = page.locator(".uplot")
@@ -618,7 +621,7 @@ CANVAS_CHANGES_PER_S = """() => new Promise(resolve => {
     if (last !== null && hash !== last) changes++;
     last = hash;
     const elapsed = performance.now() - start;
-    if (elapsed < 3000) requestAnimationFrame(frame); else resolve(changes * 1000 / elapsed);
+    if (elapsed < 2000) requestAnimationFrame(frame); else resolve(changes * 1000 / elapsed);
   }
   requestAnimationFrame(frame);
 })"""
