@@ -41,7 +41,9 @@ _log = logging.getLogger(__name__)
 
 FRICTION_LABEL = "Friction kc"
 _SYNC_QUIET_S = 1.0
-"""A widget is set from the bench's state only this long after the last change in a browser."""
+"""A widget follows a change of the bench only this long after the last change in a browser."""
+_RECONCILE_S = 5.0
+"""... and shows the bench's value, whatever it is, this long after it."""
 
 
 class _FrictionProgramme:
@@ -95,6 +97,8 @@ class Controls:
         self._reference_put_at = 0.0
         self._paused = False
         self._last_browser_change: dict[str, float] = {}
+        self._seen_level: float | None = None
+        self._seen_scheme: str | None = None
         gui = server.gui
         controller = scenario.controller
         kc0 = scenario.friction.kc[0][1]
@@ -279,20 +283,32 @@ class Controls:
         self._mirror_bench()
         self._refresh_recording()
 
-    def _quiet(self, name: str, now: float) -> bool:
-        return now - self._last_browser_change.get(name, -1e9) > _SYNC_QUIET_S
+    def _quiet(self, name: str, now: float, seconds: float = _SYNC_QUIET_S) -> bool:
+        return now - self._last_browser_change.get(name, -1e9) > seconds
 
     def _mirror_bench(self) -> None:
-        """Show what the bench reports when another client changed it."""
+        """Show what the bench reports when it changes (another client put something).
+
+        A widget follows the bench when the bench's value *changes*, a second after the
+        last change made in a browser here; a difference that lasts (a put that was
+        refused) is reconciled after ``_RECONCILE_S``. Following every difference at
+        once would snap the slider back while a put is still on its way.
+        """
         now = time.monotonic()
         state = self._model.state
-        if state is not None and self._quiet("friction", now):
+        if state is not None:
             level = min(state.friction_level, self._range.maximum)
-            if abs(level - float(self.friction.value)) > 1e-9:
+            changed = level != self._seen_level
+            self._seen_level = level
+            differs = abs(level - float(self.friction.value)) > 1e-9
+            if differs and ((changed and self._quiet("friction", now)) or self._quiet("friction", now, _RECONCILE_S)):
                 self.friction.value = level
         telemetry = self._model.telemetry
-        if telemetry is not None and self._quiet("scheme", now) and telemetry.scheme in SCHEMES:
-            if telemetry.scheme != self.scheme.value:
+        if telemetry is not None and telemetry.scheme in SCHEMES:
+            changed = telemetry.scheme != self._seen_scheme
+            self._seen_scheme = telemetry.scheme
+            differs = telemetry.scheme != self.scheme.value
+            if differs and ((changed and self._quiet("scheme", now)) or self._quiet("scheme", now, _RECONCILE_S)):
                 self.scheme.value = telemetry.scheme
 
     def _refresh_recording(self) -> None:

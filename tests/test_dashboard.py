@@ -395,7 +395,7 @@ def test_loop_timing_is_the_same_with_a_dashboard_and_two_browsers(
     with idle_priority() as threads:
         assert threads > 0
         time.sleep(1.0)
-        for _ in range(2):
+        for _ in range(3):
             for role, window in _stats_window(probe, 2.2).items():
                 serving[role].append(window)
             dashboard.proc.signal(signal.SIGSTOP)
@@ -516,9 +516,9 @@ def test_presets_the_paper_programme_and_the_brake_in_3d(
 
 
 def test_browsers_share_the_controls_and_a_reconnect_leaves_the_loop_alone(
-    loop_alone: dict[str, list[BenchStats]], dashboard: Dashboard, probe: BenchProbe, new_page: Any
+    loop_alone: dict[str, list[BenchStats]], dashboard: Dashboard, probe: BenchProbe, page: Any, new_page: Any
 ) -> None:
-    first, second = open_dashboard(new_page(), dashboard.url), open_dashboard(new_page(), dashboard.url)
+    first, second = page, open_dashboard(new_page(), dashboard.url)
     set_number(first, "Friction kc", "3.5")
     try:
         poll(lambda: slider_value(second, "Friction kc") == 3.5, timeout_s=20.0, what="the second browser's slider")
