@@ -57,8 +57,8 @@ class EmulatorOptions:
     run_until: float | None = None
     """plant seconds to run; None: until stopped"""
     reactive: bool = False
-    """lockstep: step from the link's receiving thread (for links that deliver on their own
-    thread, such as Zenoh's; not for the in-process memory link)"""
+    """act on commands from the link's receiving thread (for links that deliver on their own
+    thread, such as Zenoh's and CAN's; not for the in-process memory link)"""
     stats_period_s: float = 1.0
 
 
@@ -162,56 +162,85 @@ class Emulator:
     # -- wall clock --------------------------------------------------------------------
 
     def _run_wall(self, stop: threading.Event, stats: StatsWindow, t0: int) -> None:
-        clock, link, emulated = self.clock, self.link, self.emulated
-        Ts_ns = self.Ts_ns
-        last_seq = self._last_seq()
-        emulated.sample()
+        clock, link = self.clock, self.link
+        self.emulated.sample()
         self._publish_state(t0)
         stats.sample()
-        answered = -1  # seq of the last sample answered before the next one was due
+        self._answered = -1  # seq of the last sample answered before the next one was due
         self._last_command_ns = t0
-        pending: tuple[PlantCommand, int] | None = None
-        next_due = t0 + Ts_ns
+        self._pending: tuple[PlantCommand, int] | None = None
+        self._next_due = t0 + self.Ts_ns
+        if self.options.reactive:
+            self._run_wall_reactive(stop, stats, t0)
+            return
         while not stop.is_set():
             now = clock.now_ns()
-            if now >= next_due - _SPIN_NS:
-                # A sample is due: the plant moves on to its instant, then is measured.
-                clock.sleep_until_ns(next_due)
-                now = clock.now_ns()
-                seq = (now - t0) // Ts_ns
-                if seq > self.seq + 1:  # the loop stalled: samples never taken
-                    stats.miss(seq - self.seq - 1)
-                if answered != self.seq:
-                    stats.miss()
-                self._watchdog(now, t0)
-                emulated.apply(self.u, until=seq * self.Ts)
-                self._apply_friction_puts()
-                self.seq = seq
-                emulated.sample()
-                self._publish_state(now)
-                stats.sample()
-                next_due = t0 + (seq + 1) * Ts_ns
-                if pending is not None:
-                    self._apply_command(pending[0], pending[1], t0=t0)
-                    pending = None
-                if last_seq is not None and seq >= last_seq:
+            if now >= self._next_due - _SPIN_NS:
+                clock.sleep_until_ns(self._next_due)
+                if self._take_sample(clock.now_ns(), t0, stats):
                     return
-                self._stats_tick(stats, now)
                 continue
-            command = link.poll_command((next_due - _SPIN_NS - now) / NS_PER_S)
-            if command is None:
-                continue
-            now = clock.now_ns()
-            if command.seq > self.seq or command.seq <= self.seq - _RING:
-                self.stale_commands += 1  # answers a sample never (or too long ago) published
-                continue
-            stats.latency(now - self._published_ns[command.seq % _RING])
-            if now >= next_due:  # the next sample is due first; the command lands after it
-                pending = (command, now)
-                continue
-            if command.seq == self.seq:
-                answered = self.seq
-            self._apply_command(command, now, t0=t0)
+            command = link.poll_command((self._next_due - _SPIN_NS - now) / NS_PER_S)
+            if command is not None:
+                self._receive_command(command, clock.now_ns(), t0, stats)
+
+    def _run_wall_reactive(self, stop: threading.Event, stats: StatsWindow, t0: int) -> None:
+        """Commands are applied from the link's receiving thread the moment they arrive;
+        this thread only keeps the sample deadlines (one lock guards the plant)."""
+        clock = self.clock
+        lock = threading.Lock()
+
+        def on_command(command: PlantCommand) -> None:
+            with lock:
+                self._receive_command(command, clock.now_ns(), t0, stats)
+
+        self.link.set_listener(on_command)
+        try:
+            while not stop.is_set():
+                clock.sleep_until_ns(self._next_due)
+                with lock:
+                    if self._take_sample(clock.now_ns(), t0, stats):
+                        return
+        finally:
+            self.link.set_listener(None)
+
+    def _take_sample(self, now: int, t0: int, stats: StatsWindow) -> bool:
+        """A sample is due: the plant moves on to its instant and is measured and published.
+        Returns True when the scenario's time is up."""
+        emulated = self.emulated
+        seq = (now - t0) // self.Ts_ns
+        if seq > self.seq + 1:  # the loop stalled: samples never taken
+            stats.miss(seq - self.seq - 1)
+        if self._answered != self.seq:
+            stats.miss()
+        self._watchdog(now, t0)
+        emulated.apply(self.u, until=seq * self.Ts)
+        self._apply_friction_puts()
+        self.seq = seq
+        emulated.sample()
+        self._publish_state(now)
+        stats.sample()
+        self._next_due = t0 + (seq + 1) * self.Ts_ns
+        if self._pending is not None:
+            self._apply_command(self._pending[0], self._pending[1], t0=t0)
+            self._pending = None
+        last_seq = self._last_seq()
+        if last_seq is not None and seq >= last_seq:
+            return True
+        self._stats_tick(stats, now)
+        return False
+
+    def _receive_command(self, command: PlantCommand, now: int, t0: int, stats: StatsWindow) -> None:
+        if command.seq > self.seq or command.seq <= self.seq - _RING:
+            self.stale_commands += 1  # answers a sample never (or too long ago) published
+            return
+        stats.latency(now - self._published_ns[command.seq % _RING])
+        if now >= self._next_due:  # the next sample is due first; the command lands after it
+            self._pending = (command, now)
+            return
+        if command.seq == self.seq:
+            self._answered = self.seq
+        self._apply_command(command, now, t0=t0)
 
     def _watchdog(self, now_ns: int, t0: int) -> None:
         # Armed by the first valid command, as a drive's: a bench starting up is no fault.
