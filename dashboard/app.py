@@ -102,6 +102,13 @@ class RefreshCounter:
     at: float
 
 
+def replay_banner(alive: set[str]) -> str | None:
+    """The 'replay' badge, while an ``afcbench replay`` feeds this bench (its ``alive/replay``)."""
+    if "replay" in alive:
+        return "### ⏵ REPLAY — what you see is a recording played back (`afcbench replay`)"
+    return None
+
+
 class DashboardApp:
     """The dashboard of bench ``bench`` on an open zenoh ``session`` (the caller owns it)."""
 
@@ -263,7 +270,9 @@ class DashboardApp:
         alive = model.alive
         roles = ["router", "emulator", "controller", "recorder", ROLE]
         extra = sorted(alive - set(roles))
+        banner = replay_banner(alive)
         lines = [
+            *([banner, ""] if banner else []),
             "**Alive** (● up, ○ absent): " + " · ".join(
                 (f"**● {r}**" if r in alive else f"○ {r}") for r in roles + extra
             ),
