@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import logging
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from enum import Enum
@@ -197,7 +198,11 @@ class Emulator:
         self.link.set_listener(on_command)
         try:
             while not stop.is_set():
-                clock.sleep_until_ns(self._next_due)
+                # Sleep without the final spin: a spinning thread would hold the GIL just
+                # when commands arrive; the sample's plant time stays exact either way.
+                delay_ns = self._next_due - clock.now_ns()
+                if delay_ns > 0:
+                    time.sleep(delay_ns / NS_PER_S)
                 with lock:
                     if self._take_sample(clock.now_ns(), t0, stats):
                         return

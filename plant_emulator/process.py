@@ -52,7 +52,7 @@ def run(args: argparse.Namespace) -> int:
         clock=ClockMode(args.clock),
         watchdog_s=watchdog_s,
         run_until=scenario.duration if explicit else None,
-        reactive=True,  # lockstep steps from the link's receiving thread
+        reactive=True,  # act on commands from the link's receiving thread
     )
     stop = threading.Event()
     with BenchNode.from_args(args, role=ROLE) as node, stop_on_signals(stop):
