@@ -50,7 +50,7 @@ from typing import Any
 
 from afcbench.errors import AfcbenchError
 from afcbench.keys import DEFAULT_BENCH, validate_bench_id
-from afcbench.launcher import Child, LaunchError, _cli, _tcp_address, wait_for_tcp
+from afcbench.launcher import Child, LaunchError, cli_command, tcp_address, wait_for_tcp
 from afcbench.node import stop_on_signals
 from afcbench.zenoh_config import ZenohConfigError, validate_endpoint
 
@@ -241,13 +241,13 @@ def plan_host(lab: Lab, host: str, *, scenario: str | None = None, overrides: tu
     for process in processes:
         words = _command(lab, process, scenario=scenario or lab.scenario, overrides=overrides or lab.overrides)
         detail = ", ".join(process.listen) if process.role is Role.ROUTER else (str(process.out or "") or lab.bench)
-        children.append(Child(process.role.value, _cli(*words, quiet=quiet), detail))
+        children.append(Child(process.role.value, cli_command(*words, quiet=quiet), detail))
     return children
 
 
 def _tcp_reachable(endpoint: str) -> bool:
     try:
-        with socket.create_connection(_tcp_address(endpoint), timeout=0.5):
+        with socket.create_connection(tcp_address(endpoint), timeout=0.5):
             return True
     except OSError:
         return False

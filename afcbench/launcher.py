@@ -70,11 +70,11 @@ class Child:
             return process.wait()
 
 
-def _cli(*args: str, quiet: bool = False) -> list[str]:
+def cli_command(*args: str, quiet: bool = False) -> list[str]:
     return [sys.executable, "-m", "afcbench.cli", *(["-q"] if quiet else []), *args]
 
 
-def _tcp_address(endpoint: str) -> tuple[str, int]:
+def tcp_address(endpoint: str) -> tuple[str, int]:
     body = endpoint.split("/", 1)[1]
     host, _, port = body.rpartition(":")
     return host.strip("[]"), int(port)
@@ -82,7 +82,7 @@ def _tcp_address(endpoint: str) -> tuple[str, int]:
 
 def wait_for_tcp(endpoint: str, *, timeout_s: float, process: Child | None = None) -> None:
     """Return once something accepts TCP connections on ``endpoint``."""
-    host, port = _tcp_address(endpoint)
+    host, port = tcp_address(endpoint)
     deadline = time.monotonic() + timeout_s
     while time.monotonic() < deadline:
         if process is not None and process.poll() is not None:
@@ -124,25 +124,25 @@ class Bench:
         common = ["--bench", a.bench, "--connect", self.endpoint]
         children = []
         if self.embedded_router:
-            children.append(Child("router", _cli("router", "--listen", self.endpoint, "--bench", a.bench), self.endpoint))
+            children.append(Child("router", cli_command("router", "--listen", self.endpoint, "--bench", a.bench), self.endpoint))
         available = _available_commands()
         if a.record:
             if "record" not in available:
                 raise LaunchError("--record: the recorder (afcbench record) is not available in this version")
             recorder = ["record", *scenario_args, "--out", str(a.record), *common, *link_arguments(a)]
-            children.append(Child("recorder", _cli(*recorder), str(a.record)))
+            children.append(Child("recorder", cli_command(*recorder), str(a.record)))
         controller = ["controller", *scenario_args, *common, *link_arguments(a), "--telemetry-every", str(a.telemetry_every)]
-        children.append(Child("controller", _cli(*controller)))
+        children.append(Child("controller", cli_command(*controller)))
         emulator = ["emulator", *scenario_args, *common, *link_arguments(a), "--clock", a.clock]
         if a.watchdog is not None:
             emulator += ["--watchdog", str(a.watchdog)]
-        children.append(Child("emulator", _cli(*emulator), f"clock {a.clock}"))
+        children.append(Child("emulator", cli_command(*emulator), f"clock {a.clock}"))
         if not a.headless:
             dashboard = ["dashboard", "--bench", a.bench, "--connect", self.endpoint, "--port", str(a.port),
                          "--host", a.host]
             if a.scenario:
                 dashboard += ["--scenario", a.scenario]
-            children.append(Child("dashboard", _cli(*dashboard), f"http://{a.host}:{a.port}"))
+            children.append(Child("dashboard", cli_command(*dashboard), f"http://{a.host}:{a.port}"))
         if getattr(a, "quiet", False):
             for child in children:
                 child.argv.insert(3, "-q")

@@ -26,14 +26,14 @@ from afcbench.errors import TransportError
 from afcbench.keys import DEFAULT_BENCH, Key, key_expr, validate_bench_id
 from afcbench.zenoh_config import Mode, add_cli_arguments, config_from_args, open_session
 
-__all__ = ["BenchNode", "add_node_arguments", "add_realtime_arguments", "stop_after", "stop_on_signals", "write_json"]
+__all__ = ["BenchNode", "add_node_arguments", "bench_id_argument", "add_realtime_arguments", "stop_after", "stop_on_signals", "write_json"]
 
 _log = logging.getLogger(__name__)
 
 
 def add_node_arguments(parser: argparse.ArgumentParser) -> None:
     """``--bench`` and the zenoh options (shared by every bench process)."""
-    parser.add_argument("--bench", default=DEFAULT_BENCH, type=_bench_id, metavar="ID",
+    parser.add_argument("--bench", default=DEFAULT_BENCH, type=bench_id_argument, metavar="ID",
                         help=f"bench id: keys live under afc/ID/ (default {DEFAULT_BENCH})")
     add_cli_arguments(parser)
 
@@ -60,7 +60,8 @@ def write_json(path: Path | None, data: dict[str, Any]) -> None:
         path.write_text(json.dumps(data, indent=2) + "\n", encoding="utf-8")
 
 
-def _bench_id(text: str) -> str:
+def bench_id_argument(text: str) -> str:
+    """argparse ``type=`` for a bench id: a clear usage error when it is not valid."""
     try:
         return validate_bench_id(text)
     except ValueError as err:

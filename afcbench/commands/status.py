@@ -14,7 +14,7 @@ import logging
 from collections.abc import Iterable, Mapping
 
 from afcbench.errors import TransportError
-from afcbench.keys import validate_bench_id
+from afcbench.node import bench_id_argument
 from afcbench.zenoh_config import (
     DEFAULT_ROUTER_ENDPOINT,
     Mode,
@@ -43,18 +43,11 @@ def register(subparsers: argparse._SubParsersAction[argparse.ArgumentParser]) ->
                         help=f"router to ask (repeatable; default {DEFAULT_ROUTER_ENDPOINT})")
     parser.add_argument("--zenoh-config", default=None, metavar="FILE.json5",
                         help="zenoh configuration file replacing the defaults (e.g. deploy/secure/mtls/observer.json5)")
-    parser.add_argument("--bench", default=None, type=_bench_id, metavar="ID", help="only this bench")
+    parser.add_argument("--bench", default=None, type=bench_id_argument, metavar="ID", help="only this bench")
     parser.add_argument("--timeout", type=_positive, default=2.0, metavar="S",
                         help="how long to wait for the router's answer (default 2 s)")
     parser.add_argument("--json", action="store_true", help="print the result as JSON")
     parser.set_defaults(func=run)
-
-
-def _bench_id(text: str) -> str:
-    try:
-        return validate_bench_id(text)
-    except ValueError as err:
-        raise argparse.ArgumentTypeError(str(err)) from err
 
 
 def _positive(text: str) -> float:
