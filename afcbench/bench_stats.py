@@ -35,6 +35,8 @@ class RunTotals:
     miss_ratio: float
     rejected: int
     watchdog_faults: int
+    startup_samples: int = 0
+    """samples taken before the loop closed (no command yet): not deadline misses"""
 
     def as_dict(self) -> dict[str, Any]:
         return {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in self.__dict__.items()}
@@ -54,6 +56,7 @@ class StatsWindow:
         self._window_samples = 0
         self.samples = 0
         self.deadline_misses = 0
+        self.startup_samples = 0
 
     def sample(self) -> None:
         self.samples += 1
@@ -65,6 +68,11 @@ class StatsWindow:
 
     def miss(self, count: int = 1) -> None:
         self.deadline_misses += count
+
+    def startup(self, count: int = 1) -> None:
+        """Samples that went unanswered before the loop's first command: the controller
+        was not yet listening, which is no deadline miss."""
+        self.startup_samples += count
 
     def due(self, now_ns: int) -> bool:
         return now_ns >= self._next_due_ns
@@ -108,6 +116,7 @@ class StatsWindow:
             miss_ratio=self.deadline_misses / self.samples if self.samples else 0.0,
             rejected=rejected,
             watchdog_faults=watchdog_faults,
+            startup_samples=self.startup_samples,
         )
 
 

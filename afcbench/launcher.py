@@ -5,6 +5,11 @@ Starts a router (loopback only by default), the controller, the emulator and, un
 everything is; stops everything cleanly on Ctrl-C, SIGTERM or ``--duration``; and exits
 non-zero, naming the process, if one of them dies. With a scenario named on the command
 line the bench ends when the scenario's duration of plant time has run.
+
+Over Zenoh, ``plant/state`` and ``plant/command`` take a direct emulator-controller link
+on a free loopback port (``--loop-endpoint``; ``--loop-via-router`` to route them through
+the router as well): one hop instead of two for the loop, and the router only carries what
+observers and puts need.
 """
 
 from __future__ import annotations
@@ -24,11 +29,12 @@ from typing import Any
 from afcbench.cli_args import add_scenario_arguments, scenario_from_args
 from afcbench.errors import AfcbenchError
 from afcbench.keys import DEFAULT_BENCH, validate_bench_id
-from afcbench.link.factory import add_link_arguments, check_link_arguments, link_arguments
+from afcbench.link.factory import Transport, add_link_arguments, check_link_arguments, link_arguments
 from afcbench.node import stop_on_signals
+from afcbench.rt import LOOP_FIFO_PRIORITY, fifo_argument, loop_fifo_priority
 from afcbench.zenoh_config import DEFAULT_ROUTER_ENDPOINT, validate_endpoint
 
-__all__ = ["register", "run", "Bench", "Child"]
+__all__ = ["register", "run", "Bench", "Child", "free_tcp_endpoint"]
 
 _log = logging.getLogger(__name__)
 
@@ -72,6 +78,13 @@ class Child:
 
 def cli_command(*args: str, quiet: bool = False) -> list[str]:
     return [sys.executable, "-m", "afcbench.cli", *(["-q"] if quiet else []), *args]
+
+
+def free_tcp_endpoint(host: str = "127.0.0.1") -> str:
+    """``tcp/HOST:PORT`` with a port nobody listens on right now (the kernel's choice)."""
+    with socket.socket() as probe:
+        probe.bind((host, 0))
+        return f"tcp/{host}:{probe.getsockname()[1]}"
 
 
 def tcp_address(endpoint: str) -> tuple[str, int]:
@@ -132,11 +145,17 @@ class Bench:
             recorder = ["record", *scenario_args, "--out", str(a.record), *common, *link_arguments(a)]
             children.append(Child("recorder", cli_command(*recorder), str(a.record)))
         controller = ["controller", *scenario_args, *common, *link_arguments(a), "--telemetry-every", str(a.telemetry_every)]
-        children.append(Child("controller", cli_command(*controller)))
-        emulator = ["emulator", *scenario_args, *common, *link_arguments(a), "--clock", a.clock]
+        loop = getattr(a, "loop_endpoint", None)
+        children.append(Child("controller", cli_command(*controller), f"direct loop on {loop}" if loop else ""))
+        fifo = loop_fifo_priority(getattr(a, "fifo", None), clock=a.clock)
+        if fifo is not None:
+            controller += ["--fifo", str(fifo)]
+        emulator = ["emulator", *scenario_args, *common, *link_arguments(a), "--clock", a.clock,
+                    *(["--fifo", str(fifo)] if fifo is not None else [])]
         if a.watchdog is not None:
             emulator += ["--watchdog", str(a.watchdog)]
-        children.append(Child("emulator", cli_command(*emulator), f"clock {a.clock}"))
+        children.append(Child("emulator", cli_command(*emulator),
+                              f"clock {a.clock}" + (f", SCHED_FIFO {fifo}" if fifo is not None else "")))
         if not a.headless:
             dashboard = ["dashboard", "--bench", a.bench, "--connect", self.endpoint, "--port", str(a.port),
                          "--host", a.host]
@@ -220,6 +239,12 @@ def register(subparsers: Any) -> None:
                         help=f"where the embedded router listens and everything connects (default {DEFAULT_ROUTER_ENDPOINT})")
     parser.add_argument("--connect", default=None, metavar="ENDPOINT",
                         help="use the zenoh router already running there instead of starting one")
+    parser.add_argument("--loop-via-router", action="store_true",
+                        help="route plant/state and plant/command through the router too (default: a direct "
+                             "emulator-controller link on a free loopback port, see --loop-endpoint)")
+    parser.add_argument("--fifo", type=fifo_argument, default="auto", metavar="auto|off|PRIORITY",
+                        help=f"SCHED_FIFO for emulator and controller (default auto: priority {LOOP_FIFO_PRIORITY} "
+                             "with the wall clock when permitted, e.g. as root; never for lockstep)")
     parser.add_argument("--watchdog", type=float, default=None, metavar="MS", help="the emulator's watchdog (ms)")
     parser.add_argument("--telemetry-every", type=int, default=1, metavar="N",
                         help="controller telemetry for one sample in N (default 1)")
@@ -246,6 +271,8 @@ def run(args: argparse.Namespace) -> int:
         raise LaunchError("afcbench up needs a tcp/HOST:PORT endpoint for its router")
     scenario, explicit = scenario_from_args(args)  # fail here, before anything starts
     check_link_arguments(args)
+    if Transport(args.transport) is Transport.ZENOH and args.loop_endpoint is None and not args.loop_via_router:
+        args.loop_endpoint = free_tcp_endpoint()
     bench = Bench(args)
     stop = threading.Event()
     exit_code = 0

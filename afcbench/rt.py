@@ -23,12 +23,16 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = [
+    "LOOP_FIFO_PRIORITY",
     "Clock",
     "DeadlineTimer",
     "GcControl",
     "LatencyStats",
     "LatencySummary",
     "RealtimeResult",
+    "fifo_argument",
+    "fifo_permitted",
+    "loop_fifo_priority",
     "SimulatedClock",
     "WallClock",
     "gc_frozen",
@@ -280,12 +284,66 @@ class RealtimeResult:
     fifo: bool
 
 
+LOOP_FIFO_PRIORITY = 50
+"""the SCHED_FIFO priority ``afcbench up`` gives a wall-clock loop when it may (ros2_control's)"""
+
+
+def fifo_permitted(priority: int = LOOP_FIFO_PRIORITY) -> bool:
+    """Whether this process may use SCHED_FIFO ``priority`` (root, or RLIMIT_RTPRIO)."""
+    import resource
+
+    if not hasattr(os, "SCHED_FIFO"):
+        return False
+    if os.geteuid() == 0:
+        return True
+    soft, _hard = resource.getrlimit(resource.RLIMIT_RTPRIO)
+    return soft == resource.RLIM_INFINITY or soft >= priority
+
+
+def fifo_argument(text: str) -> int | str | None:
+    """argparse ``type=`` of a launcher's ``--fifo``: ``auto``, ``off`` or a priority 1-99."""
+    import argparse
+
+    if text in ("auto", "off"):
+        return text
+    try:
+        priority = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not auto, off or a priority 1-99") from None
+    if not 1 <= priority <= 99:
+        raise argparse.ArgumentTypeError(f"priority {priority} is not in 1..99")
+    return priority
+
+
+def loop_fifo_priority(choice: int | str | None, *, clock: str) -> int | None:
+    """The SCHED_FIFO priority a launcher gives the loop processes for ``--fifo choice``.
+
+    ``auto``: :data:`LOOP_FIFO_PRIORITY` for a wall-clock loop when the process may use
+    SCHED_FIFO, else none; never for lockstep, which runs flat out and would starve the
+    host's other processes. ``off`` / None: none. A number: that priority.
+    """
+    if choice is None or choice == "off":
+        return None
+    if choice == "auto":
+        return LOOP_FIFO_PRIORITY if clock == "wall" and fifo_permitted() else None
+    return int(choice)
+
+
+def _threads() -> list[int]:
+    """The thread ids of this process (Linux), or [0] (the calling thread) elsewhere."""
+    try:
+        return [int(tid) for tid in os.listdir("/proc/self/task")]
+    except OSError:
+        return [0]
+
+
 def try_realtime(*, cpu: int | None = None, fifo_priority: int | None = None) -> RealtimeResult:
-    """Pin the calling thread to ``cpu`` and/or give it SCHED_FIFO ``fifo_priority``.
+    """Pin this process to ``cpu`` and/or give it SCHED_FIFO ``fifo_priority``.
 
     Best effort, never required: what the OS does not permit is logged and skipped.
-    On Linux both apply to the calling thread only (threads it starts later inherit
-    them); call it from the loop's thread. Raises ValueError for nonsense arguments.
+    Both apply to every thread the process has now (on Linux: zenoh's and python-can's
+    receiving threads run the reactive loops) and are inherited by threads started later.
+    Raises ValueError for nonsense arguments.
     """
     pinned = fifo = False
     if cpu is not None:
@@ -296,7 +354,9 @@ def try_realtime(*, cpu: int | None = None, fifo_priority: int | None = None) ->
             if cpu not in allowed:
                 _log.warning("cpu %d is not available to this process (allowed: %s); not pinned", cpu, sorted(allowed))
             else:
-                os.sched_setaffinity(0, {cpu})
+                for tid in _threads():
+                    with contextlib.suppress(ProcessLookupError):  # a thread that just ended
+                        os.sched_setaffinity(tid, {cpu})
                 pinned = True
                 _log.info("pinned to cpu %d", cpu)
         except (AttributeError, OSError) as err:
@@ -305,7 +365,9 @@ def try_realtime(*, cpu: int | None = None, fifo_priority: int | None = None) ->
         if not 1 <= fifo_priority <= 99:
             raise ValueError(f"fifo_priority must be in 1..99, got {fifo_priority}")
         try:
-            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(fifo_priority))
+            for tid in _threads():
+                with contextlib.suppress(ProcessLookupError):
+                    os.sched_setscheduler(tid, os.SCHED_FIFO, os.sched_param(fifo_priority))
             fifo = True
             _log.info("SCHED_FIFO priority %d", fifo_priority)
         except (AttributeError, OSError) as err:

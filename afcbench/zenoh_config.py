@@ -49,6 +49,7 @@ __all__ = [
     "config_value",
     "describe_zenoh_error",
     "endpoints_of",
+    "insert_option",
     "make_config",
     "open_session",
     "validate_endpoint",
@@ -106,6 +107,11 @@ def validate_endpoint(endpoint: str, *, option: str = "endpoint", listening: boo
     if int(port_text) == 0 and not listening:
         raise ZenohConfigError(f"{option} {endpoint!r}: port 0 is only meaningful for --listen")
     return endpoint
+
+
+def insert_option(config: zenoh.Config, key: str, value: object) -> None:
+    """Set zenoh option ``key`` of ``config`` to ``value`` (any JSON value)."""
+    _insert(config, key, value)
 
 
 def _insert(config: zenoh.Config, key: str, value: object) -> None:

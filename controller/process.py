@@ -10,7 +10,7 @@ from typing import Any
 
 from afcbench.cli_args import add_scenario_arguments, scenario_from_args
 from afcbench.keys import Key
-from afcbench.link.factory import add_link_arguments, open_controller_link
+from afcbench.link.factory import add_link_arguments, loop_node_config, open_controller_link
 from afcbench.link.zenoh import SupervisoryChannel
 from afcbench.messages import ParamsPut, ReferencePut
 from afcbench.node import BenchNode, add_node_arguments, add_realtime_arguments, stop_after, stop_on_signals, write_json
@@ -46,7 +46,8 @@ def run(args: argparse.Namespace) -> int:
     if args.telemetry_every < 1:
         raise SystemExit("afcbench controller: error: --telemetry-every must be >= 1")
     stop = threading.Event()
-    with BenchNode.from_args(args, role=ROLE) as node, stop_on_signals(stop):
+    config = loop_node_config(args, listens=True)
+    with BenchNode(role=ROLE, bench=args.bench, config=config) as node, stop_on_signals(stop):
         link = open_controller_link(args, session=node.session, bench=node.bench)
         puts = SupervisoryChannel(node.session, bench=node.bench, keys=[Key.PARAMS, Key.REFERENCE])
         try:

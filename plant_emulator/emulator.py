@@ -214,10 +214,13 @@ class Emulator:
         Returns True when the scenario's time is up."""
         emulated = self.emulated
         seq = (now - t0) // self.Ts_ns
+        # Until the first command arrives the loop is not closed yet (the controller's
+        # subscription is still propagating): unanswered samples then are start-up, not misses.
+        count = stats.miss if self._armed else stats.startup
         if seq > self.seq + 1:  # the loop stalled: samples never taken
-            stats.miss(seq - self.seq - 1)
+            count(seq - self.seq - 1)
         if self._answered != self.seq:
-            stats.miss()
+            count()
         self._watchdog(now, t0)
         emulated.apply(self.u, until=seq * self.Ts)
         self._apply_friction_puts()

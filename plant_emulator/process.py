@@ -10,7 +10,7 @@ from typing import Any
 
 from afcbench.cli_args import add_scenario_arguments, scenario_from_args
 from afcbench.keys import Key
-from afcbench.link.factory import Transport, add_link_arguments, open_plant_link
+from afcbench.link.factory import Transport, add_link_arguments, loop_node_config, open_plant_link
 from afcbench.link.zenoh import SupervisoryChannel
 from afcbench.messages import FrictionPut
 from afcbench.node import BenchNode, add_node_arguments, add_realtime_arguments, stop_after, stop_on_signals, write_json
@@ -55,7 +55,8 @@ def run(args: argparse.Namespace) -> int:
         reactive=True,  # act on commands from the link's receiving thread
     )
     stop = threading.Event()
-    with BenchNode.from_args(args, role=ROLE) as node, stop_on_signals(stop):
+    config = loop_node_config(args, listens=False)
+    with BenchNode(role=ROLE, bench=args.bench, config=config) as node, stop_on_signals(stop):
         link = open_plant_link(args, session=node.session, bench=node.bench)
         friction = SupervisoryChannel(node.session, bench=node.bench, keys=[Key.FRICTION])
         try:
@@ -83,10 +84,10 @@ def run(args: argparse.Namespace) -> int:
             friction.close()
             link.close()
     _log.info(
-        "emulator: %d samples at %.1f Hz, latency p50 %.0f us p99 %.0f us, %d deadline misses, "
-        "%d rejected, %d watchdog faults",
+        "emulator: %d samples at %.1f Hz, latency p50 %.0f us p99 %.0f us, %d deadline misses "
+        "(after %d start-up samples), %d rejected, %d watchdog faults",
         totals.samples, totals.rate_hz, totals.latency_p50_us, totals.latency_p99_us,
-        totals.deadline_misses, totals.rejected, totals.watchdog_faults,
+        totals.deadline_misses, totals.startup_samples, totals.rejected, totals.watchdog_faults,
     )
     write_json(args.stats_json, totals.as_dict())
     return 0

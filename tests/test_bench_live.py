@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import re
 import signal
 import time
@@ -144,8 +145,11 @@ def test_bad_input_is_rejected_counted_and_never_reaches_the_plant(procs: Proces
         assert up.wait(20) == 0
 
 
-def test_controller_restart_under_the_emulator_watchdog(procs: Processes, router: int) -> None:
+@pytest.mark.parametrize("path", ["router", "direct"])
+def test_controller_restart_under_the_emulator_watchdog(procs: Processes, router: int, path: str) -> None:
     common = ["--bench", "wd", "--connect", endpoint(router)]
+    if path == "direct":  # the restarted controller listens again; the emulator reconnects
+        common += ["--loop-endpoint", endpoint(free_port())]
     with client(router) as session:
         stats = Collector(session, "wd", Key.STATS)
         telemetry = Collector(session, "wd", Key.TELEMETRY)
@@ -164,6 +168,36 @@ def test_controller_restart_under_the_emulator_watchdog(procs: Processes, router
         assert resumed.watchdog_faults >= faulted.watchdog_faults
         after = telemetry.wait_for(lambda m: m.t > held.t + 0.5, timeout=20)
         assert after.t > held.t  # the new controller picked up on the plant's time
+
+
+def test_direct_loop_link_delivers_once_and_observers_still_see_everything(
+    procs: Processes, router: int, tmp_path: Path
+) -> None:
+    """With --loop-endpoint the loop's messages take the peer link, once (the router does not
+    deliver them a second time), while a client of the router still sees every one."""
+    common = ["--bench", "dl", "--connect", endpoint(router), "--loop-endpoint", endpoint(free_port())]
+    with client(router) as session:
+        states = Collector(session, "dl", Key.STATE)
+        commands = Collector(session, "dl", Key.COMMAND)
+        controller = procs.start("controller", "controller", *common, "--stats-json", str(tmp_path / "c.json"))
+        time.sleep(1.0)
+        emulator = procs.start("emulator", "emulator", *common, "--duration", "4",
+                               "--stats-json", str(tmp_path / "e.json"))
+        assert emulator.wait(30) == 0, emulator.output()
+        time.sleep(0.3)
+        controller.signal(signal.SIGTERM)
+        assert controller.wait(20) == 0, controller.output()
+        emulated = json.loads((tmp_path / "e.json").read_text())
+        answered = json.loads((tmp_path / "c.json").read_text())
+        seen_states, seen_commands = states.snapshot(), commands.snapshot()
+    assert emulated["samples"] >= 0.9 * 4 / 0.0025
+    # Every state answered once: twice as many would mean a second delivery via the router.
+    assert emulated["samples"] - 5 <= answered["samples"] <= emulated["samples"] + 1
+    assert emulated["watchdog_faults"] == 0
+    assert "startup_samples" in emulated
+    # The observer (through the router) saw the loop's traffic too, each message once.
+    assert len({s.seq for s in seen_states}) == len(seen_states) >= 0.95 * emulated["samples"]
+    assert len({c.seq for c in seen_commands}) == len(seen_commands) >= 0.95 * answered["samples"]
 
 
 def test_up_stops_cleanly_and_names_a_dead_process(procs: Processes) -> None:

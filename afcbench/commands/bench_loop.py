@@ -24,6 +24,7 @@ from typing import Any
 
 from afcbench.errors import TransportError
 from afcbench.link.factory import Transport, add_link_arguments, link_arguments
+from afcbench.rt import fifo_argument, loop_fifo_priority
 
 __all__ = ["add_parser", "bench_loop"]
 
@@ -38,14 +39,23 @@ _NAMESPACE_SETUP = (("link", "set", "lo", "up"), ("link", "set", "lo", "multicas
 
 def bench_loop(args: argparse.Namespace) -> dict[str, Any]:
     """The real bench (router, controller, emulator as processes) for a while; its figures."""
+    from afcbench.launcher import free_tcp_endpoint
     from afcbench.link.can import network_namespace_name
 
     multicast = Transport(args.transport) is Transport.CAN and args.can_interface == "udp_multicast"
     if multicast and network_namespace_name() is None:
         return _in_own_namespace(args)
-    result = _measure(args, link_words=link_arguments(args))
-    if args.baseline and Transport(args.transport) is not Transport.ZENOH:
-        result["zenoh_baseline"] = _measure(args, link_words=["--transport", Transport.ZENOH.value])
+    zenoh = Transport(args.transport) is Transport.ZENOH
+    words = link_arguments(args)
+    if zenoh and args.loop_endpoint is None and not args.via_router:
+        words += ["--loop-endpoint", free_tcp_endpoint()]  # as `afcbench up` does
+    result = _measure(args, link_words=words)
+    if args.baseline:
+        if zenoh:  # the same bench with the loop through the router: two hops per message
+            result["via_router_baseline"] = _measure(args, link_words=["--transport", Transport.ZENOH.value])
+        else:
+            result["zenoh_baseline"] = _measure(args, link_words=["--transport", Transport.ZENOH.value,
+                                                                  "--loop-endpoint", free_tcp_endpoint()])
     result["network_namespace"] = network_namespace_name()
     result["cpus"] = os.cpu_count()
     result["load_average"] = [round(x, 2) for x in os.getloadavg()]
@@ -77,7 +87,8 @@ def _multicast_namespace() -> Iterator[str]:
 
 def _in_own_namespace(args: argparse.Namespace) -> dict[str, Any]:
     argv = ["bench", "loop", "--rate", repr(args.rate), "--duration", repr(args.duration), "--clock", args.clock,
-            "--scenario", args.scenario, *link_arguments(args), *(["--baseline"] if args.baseline else [])]
+            "--scenario", args.scenario, *link_arguments(args), *(["--baseline"] if args.baseline else []),
+            "--fifo", str(args.fifo)]
     with _multicast_namespace() as name:
         done = subprocess.run(["ip", "netns", "exec", name, sys.executable, "-m", "afcbench.cli", *argv],
                               capture_output=True, text=True, timeout=3 * args.duration + 180, check=False)
@@ -89,20 +100,17 @@ def _in_own_namespace(args: argparse.Namespace) -> dict[str, Any]:
 
 
 def _measure(args: argparse.Namespace, *, link_words: list[str]) -> dict[str, Any]:
-    import socket
+    from afcbench.launcher import free_tcp_endpoint, wait_for_tcp
 
-    from afcbench.launcher import wait_for_tcp
-
-    with socket.socket() as probe:
-        probe.bind(("127.0.0.1", 0))
-        port = probe.getsockname()[1]
-    endpoint = f"tcp/127.0.0.1:{port}"
+    endpoint = free_tcp_endpoint()
     Ts = 1.0 / args.rate
     lockstep = args.clock == "lockstep"
     # Lockstep runs as fast as it can: a long scenario, stopped after --duration wall seconds.
     overrides = ["--set", f"controller.Ts={Ts!r}", "--set", f"duration={1e6 if lockstep else args.duration + 5}"]
     scenario = [args.scenario, *overrides]
-    common = ["--bench", "benchloop", "--connect", endpoint, *link_words]
+    fifo = loop_fifo_priority(args.fifo, clock=args.clock)
+    common = ["--bench", "benchloop", "--connect", endpoint, *link_words,
+              *(["--fifo", str(fifo)] if fifo is not None else [])]
 
     def cli(*words: str) -> list[str]:
         return [sys.executable, "-m", "afcbench.cli", "-q", *words]
@@ -135,6 +143,9 @@ def _measure(args: argparse.Namespace, *, link_words: list[str]) -> dict[str, An
         "benchmark": "loop",
         "transport": transport.value,
         "link": " ".join(link_words),
+        "sched_fifo": fifo,
+        "loop_path": ("can bus" if transport is Transport.CAN else
+                      "direct peer-to-peer" if "--loop-endpoint" in link_words else "via the router"),
         "clock": args.clock,
         "rate_hz_requested": None if lockstep else args.rate,
         "duration_s": args.duration,
@@ -146,6 +157,7 @@ def _measure(args: argparse.Namespace, *, link_words: list[str]) -> dict[str, An
         "latency_max_us": emulator_totals["latency_max_us"],
         "deadline_misses": emulator_totals["deadline_misses"],
         "deadline_miss_ratio": emulator_totals["miss_ratio"],
+        "startup_samples": emulator_totals.get("startup_samples", 0),
         "watchdog_faults": emulator_totals["watchdog_faults"],
         "rejected": emulator_totals["rejected"],
         "controller_compute_p50_us": controller_totals.get("latency_p50_us"),
@@ -170,7 +182,12 @@ def add_parser(benches: Any, *, run: Callable[[argparse.Namespace], int]) -> Non
     loop.add_argument("--duration", type=float, default=10.0, metavar="S", help="wall seconds measured (default 10)")
     loop.add_argument("--clock", choices=["wall", "lockstep"], default="wall")
     add_link_arguments(loop)
+    loop.add_argument("--via-router", action="store_true",
+                      help="with --transport zenoh: route the loop through the router (default: a direct link)")
     loop.add_argument("--baseline", action="store_true",
-                      help="with --transport can: also measure the Zenoh link the same way, right after")
+                      help="also measure a baseline the same way, right after: the loop through the router "
+                           "(zenoh), or the direct Zenoh loop (can)")
+    loop.add_argument("--fifo", type=fifo_argument, default="auto", metavar="auto|off|PRIORITY",
+                      help="SCHED_FIFO for emulator and controller, as `afcbench up --fifo` (default auto)")
     loop.add_argument("--scenario", default="servo-bench", help="scenario run by the bench (default servo-bench)")
     loop.set_defaults(func=run, bench_func=bench_loop)

@@ -1,7 +1,8 @@
 """Choosing a link by name (``--transport``): the processes ask here, never a backend.
 
 ``zenoh`` (the default) carries ``plant/state`` and ``plant/command`` on the bench's Zenoh
-session; ``can`` carries them as CAN frames (SPEC §5) while everything else stays on Zenoh,
+session — through the router, or with ``--loop-endpoint`` over a direct peer-to-peer link
+between emulator and controller (:func:`loop_node_config`); ``can`` carries them as CAN frames (SPEC §5) while everything else stays on Zenoh,
 on the bus chosen by ``--can-interface`` / ``--can-channel`` (:mod:`afcbench.link.can`).
 """
 
@@ -13,8 +14,11 @@ from typing import Any
 
 from afcbench.link.base import ControllerLink, PlantLink
 
-__all__ = ["Transport", "add_link_arguments", "can_bus_config", "check_link_arguments", "link_arguments",
-           "open_controller_link", "open_plant_link"]
+__all__ = ["LOOP_RETRY", "Transport", "add_link_arguments", "can_bus_config", "check_link_arguments",
+           "link_arguments", "loop_node_config", "open_controller_link", "open_plant_link"]
+
+LOOP_RETRY = {"period_init_ms": 100, "period_max_ms": 500, "period_increase_factor": 2}
+"""how often the emulator retries the direct link while the controller is away (restart)"""
 
 
 class Transport(str, Enum):
@@ -33,6 +37,10 @@ def add_link_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--can-channel", default=None, metavar="CHANNEL",
                        help="with --transport can: the bus's channel (default vcan0 for socketcan, the group "
                             "239.74.163.2 for udp_multicast)")
+    group.add_argument("--loop-endpoint", default=None, metavar="ENDPOINT",
+                       help="with --transport zenoh: a direct emulator-controller link without the router hop "
+                            "(the controller listens on ENDPOINT, the emulator connects to it; both stay "
+                            "connected to the router for everything else). `afcbench up` picks one itself")
 
 
 def link_arguments(args: argparse.Namespace) -> list[str]:
@@ -42,7 +50,46 @@ def link_arguments(args: argparse.Namespace) -> list[str]:
         words += ["--can-interface", args.can_interface]
         if args.can_channel is not None:
             words += ["--can-channel", args.can_channel]
+    if getattr(args, "loop_endpoint", None) is not None:
+        words += ["--loop-endpoint", args.loop_endpoint]
     return words
+
+
+def loop_node_config(args: argparse.Namespace, *, listens: bool) -> Any:
+    """The Zenoh configuration of the emulator (``listens=False``) or controller
+    (``listens=True``) process.
+
+    Without ``--loop-endpoint``: a client of the router, like every process. With it, a
+    Zenoh *peer* connected to the router (observers and supervisory puts still travel
+    there) and directly to the other end of the loop: the controller listens on the
+    endpoint, the emulator connects to it and, while the controller is away (a restart),
+    retries every 0.1-0.5 s; meanwhile its watchdog holds the plant, as on a lost fieldbus.
+    """
+    from afcbench.zenoh_config import DEFAULT_ROUTER_ENDPOINT, Mode, config_from_args, make_config, validate_endpoint
+
+    endpoint = getattr(args, "loop_endpoint", None)
+    if endpoint is None:
+        return config_from_args(args, Mode.CLIENT)
+    if Transport(args.transport) is not Transport.ZENOH:
+        from afcbench.zenoh_config import ZenohConfigError
+
+        raise ZenohConfigError("--loop-endpoint is the Zenoh loop's direct link: it needs --transport zenoh")
+    validate_endpoint(endpoint, option="--loop-endpoint", listening=listens)
+    connect = list(args.connect or [DEFAULT_ROUTER_ENDPOINT])
+    listen = list(args.listen or [])
+    if listens:
+        listen.append(endpoint)
+    else:
+        connect.append(endpoint)
+    config = make_config(mode=Mode.PEER, connect=connect, listen=listen, config_file=args.zenoh_config)
+    if not listens:
+        from afcbench.zenoh_config import insert_option
+
+        insert_option(config, "connect/retry", LOOP_RETRY)
+        # Do not wait in open() for a controller that is not there yet: retry in the background.
+        insert_option(config, "connect/timeout_ms", 500)
+        insert_option(config, "connect/exit_on_failure", False)
+    return config
 
 
 def can_bus_config(args: argparse.Namespace) -> Any:
