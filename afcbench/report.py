@@ -14,13 +14,15 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from matplotlib.axes import Axes
-from matplotlib.figure import Figure
-from matplotlib.lines import Line2D
+from typing import TYPE_CHECKING
 
 from afcbench.errors import RecordingError
 from afcbench.keys import Key
 from afcbench.recording import Recording, open_recording
+
+if TYPE_CHECKING:  # matplotlib is imported when a figure is drawn, not by every afcbench command
+    from matplotlib.axes import Axes
+    from matplotlib.figure import Figure
 
 __all__ = ["downsample", "figure", "make_report", "register", "run"]
 
@@ -127,6 +129,8 @@ def _draw_dashed(ax: Axes, curves: list[tuple[Signal, str, str]], label: str) ->
 
 
 def _style_legend(ax: Axes, entries: list[tuple[str, dict[str, object]]]) -> None:
+    from matplotlib.lines import Line2D
+
     handles = [Line2D([], [], label=label, **style) for label, style in entries]
     ax.legend(handles=handles, loc="upper right", fontsize="small")
 
@@ -153,6 +157,8 @@ def figure(
 ) -> Figure:
     """The four-panel figure of every run in ``recordings`` (objects or paths)."""
     runs = _runs(recordings)
+    from matplotlib.figure import Figure
+
     fig = Figure(figsize=(10.0, 9.0), dpi=DPI, layout="constrained")
     axes = fig.subplots(4, 1, sharex=True)
     position_ax, error_ax, compensation_ax, kc_ax = axes

@@ -5,9 +5,25 @@ validated puts as any client (``plant/friction``, ``controller/params``, ``refer
 app, :class:`BenchModel` the bench as seen from the subscribers.
 """
 
-from dashboard.app import DashboardApp, DashboardError, PortBusyError, start_viser
-from dashboard.programmes import FrictionPreset, FrictionRange, ReferenceKind, friction_range, reference_programme
-from dashboard.state import BenchModel, Trace
+import importlib
+from typing import Any
+
+# Imported on first use (PEP 562): `afcbench emulator` registers the dashboard's command
+# without paying for viser at every start.
+_EXPORTS = {
+    "DashboardApp": "dashboard.app", "DashboardError": "dashboard.app", "PortBusyError": "dashboard.app",
+    "start_viser": "dashboard.app", "FrictionPreset": "dashboard.programmes", "FrictionRange": "dashboard.programmes",
+    "ReferenceKind": "dashboard.programmes", "friction_range": "dashboard.programmes",
+    "reference_programme": "dashboard.programmes", "BenchModel": "dashboard.state", "Trace": "dashboard.state",
+}
+
+
+def __getattr__(name: str) -> Any:
+    module = _EXPORTS.get(name)
+    if module is None:
+        raise AttributeError(f"module 'dashboard' has no attribute {name!r}")
+    return getattr(importlib.import_module(module), name)
+
 
 __all__ = [
     "BenchModel", "DashboardApp", "DashboardError", "FrictionPreset", "FrictionRange", "PortBusyError",
