@@ -144,14 +144,13 @@ class Bench:
                 raise LaunchError("--record: the recorder (afcbench record) is not available in this version")
             recorder = ["record", *scenario_args, "--out", str(a.record), *common, *link_arguments(a)]
             children.append(Child("recorder", cli_command(*recorder), str(a.record)))
-        controller = ["controller", *scenario_args, *common, *link_arguments(a), "--telemetry-every", str(a.telemetry_every)]
+        fifo = loop_fifo_priority(getattr(a, "fifo", None), clock=a.clock)
+        realtime = ["--fifo", str(fifo)] if fifo is not None else []
+        controller = ["controller", *scenario_args, *common, *link_arguments(a), "--telemetry-every", str(a.telemetry_every),
+                      *realtime]
         loop = getattr(a, "loop_endpoint", None)
         children.append(Child("controller", cli_command(*controller), f"direct loop on {loop}" if loop else ""))
-        fifo = loop_fifo_priority(getattr(a, "fifo", None), clock=a.clock)
-        if fifo is not None:
-            controller += ["--fifo", str(fifo)]
-        emulator = ["emulator", *scenario_args, *common, *link_arguments(a), "--clock", a.clock,
-                    *(["--fifo", str(fifo)] if fifo is not None else [])]
+        emulator = ["emulator", *scenario_args, *common, *link_arguments(a), "--clock", a.clock, *realtime]
         if a.watchdog is not None:
             emulator += ["--watchdog", str(a.watchdog)]
         children.append(Child("emulator", cli_command(*emulator),

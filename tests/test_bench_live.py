@@ -224,3 +224,42 @@ def test_up_stops_cleanly_and_names_a_dead_process(procs: Processes) -> None:
     assert "controller" in up.output() and "exited with code -9" in up.output()
     for name, pid in pids.items():
         assert not pid_alive(pid), f"{name} left behind"
+
+
+def _up_plan(*words: str) -> dict[str, list[str]]:
+    """The command lines `afcbench up WORDS` would start, by process name (nothing runs)."""
+    import argparse
+
+    from afcbench import launcher
+    from afcbench.cli import build_parser
+    from afcbench.link.factory import Transport
+
+    args = build_parser().parse_args(["up", "--headless", *words])
+    assert isinstance(args, argparse.Namespace)
+    if Transport(args.transport) is Transport.ZENOH and args.loop_endpoint is None and not args.loop_via_router:
+        args.loop_endpoint = launcher.free_tcp_endpoint()  # as launcher.run does
+    return {child.name: child.argv for child in launcher.Bench(args).plan()}
+
+
+def test_up_gives_the_loop_a_direct_link_unless_told_otherwise() -> None:
+    from afcbench.rt import LOOP_FIFO_PRIORITY, fifo_permitted
+
+    plan = _up_plan()
+    controller, emulator = plan["controller"], plan["emulator"]
+    endpoint = controller[controller.index("--loop-endpoint") + 1]
+    assert endpoint.startswith("tcp/127.0.0.1:")  # loopback only
+    assert emulator[emulator.index("--loop-endpoint") + 1] == endpoint
+    assert "--loop-endpoint" not in plan["router"]
+    for argv in (controller, emulator):  # SCHED_FIFO for a wall-clock loop when permitted (root in CI)
+        if fifo_permitted():
+            assert argv[argv.index("--fifo") + 1] == str(LOOP_FIFO_PRIORITY)
+        else:
+            assert "--fifo" not in argv
+
+    routed = _up_plan("--loop-via-router", "--fifo", "off")
+    assert all("--loop-endpoint" not in argv and "--fifo" not in argv for argv in routed.values())
+    lockstep = _up_plan("--clock", "lockstep")
+    assert "--fifo" not in lockstep["emulator"] and "--fifo" not in lockstep["controller"]
+    explicit = _up_plan("--loop-endpoint", "tcp/127.0.0.1:7600", "--fifo", "20")
+    assert explicit["emulator"][explicit["emulator"].index("--loop-endpoint") + 1] == "tcp/127.0.0.1:7600"
+    assert explicit["emulator"][explicit["emulator"].index("--fifo") + 1] == "20"

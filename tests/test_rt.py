@@ -22,6 +22,10 @@ from afcbench.rt import (
     WallClock,
     gc_frozen,
     try_realtime,
+    LOOP_FIFO_PRIORITY,
+    fifo_argument,
+    fifo_permitted,
+    loop_fifo_priority,
 )
 
 MS = 1_000_000
@@ -188,7 +192,11 @@ def test_try_realtime_pins_when_allowed() -> None:
         assert try_realtime(cpu=cpu).cpu_pinned
         assert os.sched_getaffinity(0) == {cpu}
     finally:
-        os.sched_setaffinity(0, original)
+        for tid in os.listdir("/proc/self/task"):  # every thread was pinned: unpin them all
+            try:
+                os.sched_setaffinity(int(tid), original)
+            except ProcessLookupError:
+                pass
 
 
 def test_try_realtime_fifo_never_fails() -> None:
@@ -206,3 +214,46 @@ def test_try_realtime_fifo_never_fails() -> None:
     assert result.returncode == 0, result.stderr
     fifo, really = result.stdout.split()
     assert fifo == really  # reports what actually happened, whether permitted or not
+
+
+def test_try_realtime_reaches_threads_started_before_it() -> None:
+    """The reactive loops run on the link's receiving thread, started before the loop asks
+    for SCHED_FIFO: every thread of the process gets it (in a child process)."""
+    code = (
+        "import os, threading, time\n"
+        "from afcbench.rt import try_realtime\n"
+        "tid = []; ready = threading.Event(); done = threading.Event()\n"
+        "def body():\n"
+        "    tid.append(threading.get_native_id()); ready.set(); done.wait(10)\n"
+        "t = threading.Thread(target=body); t.start(); ready.wait(10)\n"
+        "r = try_realtime(fifo_priority=1)\n"
+        "print(r.fifo, os.sched_getscheduler(tid[0]) == os.SCHED_FIFO)\n"
+        "done.set(); t.join()\n"
+    )
+    result = subprocess.run(
+        [sys.executable, "-c", code], env=dict(os.environ, PYTHONPATH=str(ROOT)),
+        capture_output=True, text=True, timeout=30,
+    )
+    assert result.returncode == 0, result.stderr
+    fifo, other_thread = result.stdout.split()
+    if not fifo_permitted(1):
+        pytest.skip("SCHED_FIFO is not permitted here (needs root or RLIMIT_RTPRIO)")
+    assert fifo == other_thread == "True"
+
+
+def test_loop_fifo_priority_auto_only_for_a_wall_clock_loop() -> None:
+    expected = LOOP_FIFO_PRIORITY if fifo_permitted() else None
+    assert loop_fifo_priority("auto", clock="wall") == expected
+    assert loop_fifo_priority("auto", clock="lockstep") is None  # flat out: would starve the host
+    assert loop_fifo_priority("off", clock="wall") is None
+    assert loop_fifo_priority(None, clock="wall") is None
+    assert loop_fifo_priority(7, clock="lockstep") == 7  # an explicit priority is obeyed
+
+
+@pytest.mark.parametrize("text", ["0", "100", "fast", "1.5"])
+def test_fifo_argument_rejects_nonsense(text: str) -> None:
+    import argparse
+
+    with pytest.raises(argparse.ArgumentTypeError):
+        fifo_argument(text)
+    assert fifo_argument("auto") == "auto" and fifo_argument("off") == "off" and fifo_argument("99") == 99

@@ -88,7 +88,7 @@ def _multicast_namespace() -> Iterator[str]:
 def _in_own_namespace(args: argparse.Namespace) -> dict[str, Any]:
     argv = ["bench", "loop", "--rate", repr(args.rate), "--duration", repr(args.duration), "--clock", args.clock,
             "--scenario", args.scenario, *link_arguments(args), *(["--baseline"] if args.baseline else []),
-            "--fifo", str(args.fifo)]
+            "--fifo", str(args.fifo), "--telemetry-every", str(args.telemetry_every)]
     with _multicast_namespace() as name:
         done = subprocess.run(["ip", "netns", "exec", name, sys.executable, "-m", "afcbench.cli", *argv],
                               capture_output=True, text=True, timeout=3 * args.duration + 180, check=False)
@@ -122,7 +122,8 @@ def _measure(args: argparse.Namespace, *, link_words: list[str]) -> dict[str, An
         processes = [subprocess.Popen(cli("router", "--listen", endpoint))]
         try:
             wait_for_tcp(endpoint, timeout_s=10.0)
-            processes.append(subprocess.Popen(cli("controller", *scenario, *common, "--stats-json", str(controller_json))))
+            processes.append(subprocess.Popen(cli("controller", *scenario, *common, "--stats-json", str(controller_json),
+                                                  "--telemetry-every", str(args.telemetry_every))))
             time.sleep(0.5)
             emulator = subprocess.Popen(cli("emulator", *scenario, *common, "--clock", args.clock,
                                             "--duration", str(args.duration), "--stats-json", str(emulator_json)))
@@ -144,6 +145,7 @@ def _measure(args: argparse.Namespace, *, link_words: list[str]) -> dict[str, An
         "transport": transport.value,
         "link": " ".join(link_words),
         "sched_fifo": fifo,
+        "telemetry_every": args.telemetry_every,
         "loop_path": ("can bus" if transport is Transport.CAN else
                       "direct peer-to-peer" if "--loop-endpoint" in link_words else "via the router"),
         "clock": args.clock,
@@ -187,6 +189,8 @@ def add_parser(benches: Any, *, run: Callable[[argparse.Namespace], int]) -> Non
     loop.add_argument("--baseline", action="store_true",
                       help="also measure a baseline the same way, right after: the loop through the router "
                            "(zenoh), or the direct Zenoh loop (can)")
+    loop.add_argument("--telemetry-every", type=int, default=1, metavar="N",
+                      help="controller telemetry for one sample in N, as `afcbench up --telemetry-every` (default 1)")
     loop.add_argument("--fifo", type=fifo_argument, default="auto", metavar="auto|off|PRIORITY",
                       help="SCHED_FIFO for emulator and controller, as `afcbench up --fifo` (default auto)")
     loop.add_argument("--scenario", default="servo-bench", help="scenario run by the bench (default servo-bench)")
