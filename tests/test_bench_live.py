@@ -263,3 +263,25 @@ def test_up_gives_the_loop_a_direct_link_unless_told_otherwise() -> None:
     explicit = _up_plan("--loop-endpoint", "tcp/127.0.0.1:7600", "--fifo", "20")
     assert explicit["emulator"][explicit["emulator"].index("--loop-endpoint") + 1] == "tcp/127.0.0.1:7600"
     assert explicit["emulator"][explicit["emulator"].index("--fifo") + 1] == "20"
+
+
+def test_bench_loop_measures_the_direct_link_beside_the_router_path() -> None:
+    """`bench loop --baseline` over Zenoh: the bench as `up` runs it, then the loop through
+    the router, in one run; each with its figures and a verdict against the target."""
+    import subprocess
+    import sys
+
+    done = subprocess.run(
+        [sys.executable, "-m", "afcbench.cli", "bench", "loop", "--rate", "400", "--duration", "2", "--baseline"],
+        capture_output=True, text=True, timeout=180, check=False,
+    )
+    assert done.returncode == 0, done.stderr[-3000:]
+    result = json.loads(done.stdout)
+    baseline = result["via_router_baseline"]
+    assert result["loop_path"] == "direct peer-to-peer" and baseline["loop_path"] == "via the router"
+    for run in (result, baseline):
+        assert run["samples"] >= 0.8 * 2 * 400 and run["rejected"] == 0
+        assert 0 < run["latency_p50_us"] <= run["latency_p99_us"] <= run["latency_p999_us"]
+        assert isinstance(run["target_met"], bool)
+        assert run["target_met"] == (run["deadline_misses"] == 0 and run["latency_p99_us"] <= 500)
+        assert run["startup_samples"] >= 0
