@@ -199,6 +199,17 @@ def test_try_realtime_pins_when_allowed() -> None:
                 pass
 
 
+def _child_prints(code: str) -> list[str]:
+    """The words ``code`` prints, run in a child process (the test runner's scheduling is
+    not touched)."""
+    result = subprocess.run(
+        [sys.executable, "-c", code], env=dict(os.environ, PYTHONPATH=str(ROOT)),
+        capture_output=True, text=True, timeout=30,
+    )
+    assert result.returncode == 0, result.stderr
+    return result.stdout.split()
+
+
 def test_try_realtime_fifo_never_fails() -> None:
     """In a child process, so the test runner's scheduling is not touched."""
     code = (
@@ -207,12 +218,7 @@ def test_try_realtime_fifo_never_fails() -> None:
         "r = try_realtime(fifo_priority=1)\n"
         "print(r.fifo, os.sched_getscheduler(0) == os.SCHED_FIFO)\n"
     )
-    result = subprocess.run(
-        [sys.executable, "-c", code], env=dict(os.environ, PYTHONPATH=str(ROOT)),
-        capture_output=True, text=True, timeout=30,
-    )
-    assert result.returncode == 0, result.stderr
-    fifo, really = result.stdout.split()
+    fifo, really = _child_prints(code)
     assert fifo == really  # reports what actually happened, whether permitted or not
 
 
@@ -230,12 +236,7 @@ def test_try_realtime_reaches_threads_started_before_it() -> None:
         "print(r.fifo, os.sched_getscheduler(tid[0]) == os.SCHED_FIFO)\n"
         "done.set(); t.join()\n"
     )
-    result = subprocess.run(
-        [sys.executable, "-c", code], env=dict(os.environ, PYTHONPATH=str(ROOT)),
-        capture_output=True, text=True, timeout=30,
-    )
-    assert result.returncode == 0, result.stderr
-    fifo, other_thread = result.stdout.split()
+    fifo, other_thread = _child_prints(code)
     if not fifo_permitted(1):
         pytest.skip("SCHED_FIFO is not permitted here (needs root or RLIMIT_RTPRIO)")
     assert fifo == other_thread == "True"
