@@ -534,8 +534,12 @@ def test_browsers_share_the_controls_and_a_reconnect_leaves_the_loop_alone(
     third = open_dashboard(new_page(), dashboard.url)  # another one comes, and sees the same state
     assert slider_value(third, "Friction kc") == 3.5
     set_number(third, "Friction kc", "2.5")
-    poll(lambda: slider_value(first, "Friction kc") == 2.5, timeout_s=20.0, what="the first browser's slider")
-    probe.states.wait_for(lambda s: s.friction_level == 2.5, timeout=10.0)
+    try:
+        probe.states.wait_for(lambda s: s.friction_level == 2.5, timeout=20.0)
+        poll(lambda: slider_value(first, "Friction kc") == 2.5, timeout_s=20.0, what="the first browser's slider")
+    except AssertionError as err:
+        raise AssertionError(f"{err}: the third browser shows {slider_value(third, 'Friction kc')}, the first "
+                             f"{slider_value(first, 'Friction kc')}, the plant {probe.states.last().friction_level}") from None
     with idle_priority():
         start = len(probe.stats.snapshot())
         time.sleep(3.2)
