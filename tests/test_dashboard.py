@@ -535,8 +535,10 @@ def test_browsers_share_the_controls_and_a_reconnect_leaves_the_loop_alone(
     assert slider_value(third, "Friction kc") == 3.5
     set_number(third, "Friction kc", "2.5")
     try:
-        probe.states.wait_for(lambda s: s.friction_level == 2.5, timeout=20.0)
-        poll(lambda: slider_value(first, "Friction kc") == 2.5, timeout_s=20.0, what="the first browser's slider")
+        # Generous waits: on a 2-core runner the browsers render in software beside the bench;
+        # a change that is slow to show still has to show (see the diagnostic below).
+        probe.states.wait_for(lambda s: s.friction_level == 2.5, timeout=45.0)
+        poll(lambda: slider_value(first, "Friction kc") == 2.5, timeout_s=45.0, what="the first browser's slider")
     except AssertionError as err:
         raise AssertionError(f"{err}: the third browser shows {slider_value(third, 'Friction kc')}, the first "
                              f"{slider_value(first, 'Friction kc')}, the plant {probe.states.last().friction_level}") from None
