@@ -228,10 +228,11 @@ def test_bench_model_decimates_keeps_kc_and_counts_rejections(session: zenoh.Ses
             publisher.put(state_key, messages.encode(PlantState(
                 t=0.0, position=0.75, velocity=0.0, friction_level=4.5, friction_force=0.0, stuck=True, seq=0)))
             wait_until(lambda: model.poll() >= 0 and model.state is not None, timeout=5.0, what="a plant state")
-            for i in range(1000):  # 1 s of plant time at 1 kHz
-                publisher.put(telemetry_key, messages.encode(_telemetry(i * 1e-3, i)))
-            publisher.put(telemetry_key, b"{not json")
-            publisher.put(telemetry_key, b'{"t": NaN}')
+            for i in range(1000):  # 1 s of plant time at 1 kHz, none dropped on the way (BLOCK)
+                publisher.put(telemetry_key, messages.encode(_telemetry(i * 1e-3, i)),
+                              congestion_control=zenoh.CongestionControl.BLOCK)
+            publisher.put(telemetry_key, b"{not json", congestion_control=zenoh.CongestionControl.BLOCK)
+            publisher.put(telemetry_key, b'{"t": NaN}', congestion_control=zenoh.CongestionControl.BLOCK)
             wait_until(lambda: model.poll() >= 0 and model.telemetry is not None and model.telemetry.seq == 999,
                        timeout=5.0, what="the last telemetry sample")
             trace = model.trace(10.0)

@@ -171,7 +171,10 @@ class SupervisoryChannel:
     thread instead of being queued. Invalid payloads are counted in ``rejected`` by kind
     and logged once per kind.
 
-    Sending: :meth:`put` validates the message as a receiver would, then puts it.
+    Sending: :meth:`put` validates the message as a receiver would, then puts it with
+    *block* congestion control: an operator's friction change or parameter is rare and
+    must not be lost (a dropped put was seen on a loaded 2-core host: the plant kept its
+    old friction and the dashboard's slider snapped back); the sample streams drop instead.
     """
 
     def __init__(
@@ -255,7 +258,8 @@ class SupervisoryChannel:
         messages.decode(type(message), payload)  # raises MessageError naming the bad field
         key = type(message)._key
         try:
-            self._session.put(key_expr(self._bench, key), payload, encoding=_JSON)
+            self._session.put(key_expr(self._bench, key), payload, encoding=_JSON,
+                              congestion_control=zenoh.CongestionControl.BLOCK)
         except zenoh.ZError as err:
             raise TransportError(f"cannot put {key.value}: {err}") from err
 
