@@ -34,7 +34,7 @@ from afcbench.node import stop_on_signals
 from afcbench.rt import LOOP_FIFO_PRIORITY, fifo_argument, loop_fifo_priority
 from afcbench.zenoh_config import DEFAULT_ROUTER_ENDPOINT, validate_endpoint
 
-__all__ = ["register", "run", "Bench", "Child", "free_tcp_endpoint"]
+__all__ = ["register", "run", "Bench", "Child", "choose_loop_endpoint", "free_tcp_endpoint"]
 
 _log = logging.getLogger(__name__)
 
@@ -85,6 +85,13 @@ def free_tcp_endpoint(host: str = "127.0.0.1") -> str:
     with socket.socket() as probe:
         probe.bind((host, 0))
         return f"tcp/{host}:{probe.getsockname()[1]}"
+
+
+def choose_loop_endpoint(args: argparse.Namespace, *, via_router: bool) -> None:
+    """Give a Zenoh bench's loop a direct link on a free loopback port (``args.loop_endpoint``)
+    unless one is given already or the loop is to go ``via_router``."""
+    if Transport(args.transport) is Transport.ZENOH and args.loop_endpoint is None and not via_router:
+        args.loop_endpoint = free_tcp_endpoint()
 
 
 def tcp_address(endpoint: str) -> tuple[str, int]:
@@ -270,8 +277,7 @@ def run(args: argparse.Namespace) -> int:
         raise LaunchError("afcbench up needs a tcp/HOST:PORT endpoint for its router")
     scenario, explicit = scenario_from_args(args)  # fail here, before anything starts
     check_link_arguments(args)
-    if Transport(args.transport) is Transport.ZENOH and args.loop_endpoint is None and not args.loop_via_router:
-        args.loop_endpoint = free_tcp_endpoint()
+    choose_loop_endpoint(args, via_router=args.loop_via_router)
     bench = Bench(args)
     stop = threading.Event()
     exit_code = 0

@@ -24,7 +24,7 @@ import zenoh
 from afcbench import messages
 from afcbench.errors import TransportError
 from afcbench.keys import DEFAULT_BENCH, Key, key_expr, validate_bench_id
-from afcbench.zenoh_config import Mode, add_cli_arguments, config_from_args, open_session
+from afcbench.zenoh_config import add_cli_arguments, open_session
 
 __all__ = ["BenchNode", "add_node_arguments", "bench_id_argument", "add_realtime_arguments", "stop_after", "stop_on_signals", "write_json"]
 
@@ -99,10 +99,6 @@ class BenchNode:
         except Exception:
             self.session.close()
             raise
-
-    @classmethod
-    def from_args(cls, args: argparse.Namespace, *, role: str) -> BenchNode:
-        return cls(role=role, bench=args.bench, config=config_from_args(args, Mode.CLIENT))
 
     def publisher(self, key: Key) -> zenoh.Publisher:
         publisher = self._publishers.get(key)

@@ -111,10 +111,6 @@ def validate_endpoint(endpoint: str, *, option: str = "endpoint", listening: boo
 
 def insert_option(config: zenoh.Config, key: str, value: object) -> None:
     """Set zenoh option ``key`` of ``config`` to ``value`` (any JSON value)."""
-    _insert(config, key, value)
-
-
-def _insert(config: zenoh.Config, key: str, value: object) -> None:
     try:
         config.insert_json5(key, json.dumps(value))
     except zenoh.ZError as err:
@@ -172,7 +168,7 @@ def make_config(
         config = _load_file(Path(config_file))
         file_mode = config_value(config, "mode")
         if file_mode is None:
-            _insert(config, "mode", mode.value)
+            insert_option(config, "mode", mode.value)
         elif file_mode != mode.value:
             _log.info("zenoh mode %r from %s is kept (this process defaults to %r)", file_mode, config_file, mode.value)
         if config_value(config, "scouting/multicast/enabled") is not False:
@@ -182,20 +178,20 @@ def make_config(
             )
     else:
         config = zenoh.Config()
-        _insert(config, "mode", mode.value)
-        _insert(config, "scouting/multicast/enabled", False)
-        _insert(config, "scouting/gossip/enabled", False)
+        insert_option(config, "mode", mode.value)
+        insert_option(config, "scouting/multicast/enabled", False)
+        insert_option(config, "scouting/gossip/enabled", False)
         # With scouting off, the 500 ms a router/peer waits for scouted peers at open is dead time.
-        _insert(config, "scouting/delay", 0)
-        _insert(config, "timestamping/enabled", True)
+        insert_option(config, "scouting/delay", 0)
+        insert_option(config, "timestamping/enabled", True)
         if connect is None:
             connect = _default_connect(mode)
         if listen is None:
             listen = _default_listen(mode)
     if connect is not None:
-        _insert(config, "connect/endpoints", connect)
+        insert_option(config, "connect/endpoints", connect)
     if listen is not None:
-        _insert(config, "listen/endpoints", listen)
+        insert_option(config, "listen/endpoints", listen)
     if config_file is not None:
         wide = [e for e in endpoints_of(config, "listen") if _WILDCARD_HOST_RE.search(e)]
         if wide:

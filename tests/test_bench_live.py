@@ -232,12 +232,10 @@ def _up_plan(*words: str) -> dict[str, list[str]]:
 
     from afcbench import launcher
     from afcbench.cli import build_parser
-    from afcbench.link.factory import Transport
 
     args = build_parser().parse_args(["up", "--headless", *words])
     assert isinstance(args, argparse.Namespace)
-    if Transport(args.transport) is Transport.ZENOH and args.loop_endpoint is None and not args.loop_via_router:
-        args.loop_endpoint = launcher.free_tcp_endpoint()  # as launcher.run does
+    launcher.choose_loop_endpoint(args, via_router=args.loop_via_router)  # as launcher.run does
     return {child.name: child.argv for child in launcher.Bench(args).plan()}
 
 

@@ -39,19 +39,16 @@ _NAMESPACE_SETUP = (("link", "set", "lo", "up"), ("link", "set", "lo", "multicas
 
 def bench_loop(args: argparse.Namespace) -> dict[str, Any]:
     """The real bench (router, controller, emulator as processes) for a while; its figures."""
-    from afcbench.launcher import free_tcp_endpoint
+    from afcbench.launcher import choose_loop_endpoint, free_tcp_endpoint
     from afcbench.link.can import network_namespace_name
 
     multicast = Transport(args.transport) is Transport.CAN and args.can_interface == "udp_multicast"
     if multicast and network_namespace_name() is None:
         return _in_own_namespace(args)
-    zenoh = Transport(args.transport) is Transport.ZENOH
-    words = link_arguments(args)
-    if zenoh and args.loop_endpoint is None and not args.via_router:
-        words += ["--loop-endpoint", free_tcp_endpoint()]  # as `afcbench up` does
-    result = _measure(args, link_words=words)
+    choose_loop_endpoint(args, via_router=args.via_router)  # as `afcbench up` does
+    result = _measure(args, link_words=link_arguments(args))
     if args.baseline:
-        if zenoh:  # the same bench with the loop through the router: two hops per message
+        if Transport(args.transport) is Transport.ZENOH:  # the same bench with the loop through the router: two hops per message
             result["via_router_baseline"] = _measure(args, link_words=["--transport", Transport.ZENOH.value])
         else:
             result["zenoh_baseline"] = _measure(args, link_words=["--transport", Transport.ZENOH.value,

@@ -2,8 +2,9 @@
 
 ``zenoh`` (the default) carries ``plant/state`` and ``plant/command`` on the bench's Zenoh
 session — through the router, or with ``--loop-endpoint`` over a direct peer-to-peer link
-between emulator and controller (:func:`loop_node_config`); ``can`` carries them as CAN frames (SPEC §5) while everything else stays on Zenoh,
-on the bus chosen by ``--can-interface`` / ``--can-channel`` (:mod:`afcbench.link.can`).
+between emulator and controller (:func:`loop_node_config`); ``can`` carries them as CAN
+frames (SPEC §5) while everything else stays on Zenoh, on the bus chosen by
+``--can-interface`` / ``--can-channel`` (:mod:`afcbench.link.can`).
 """
 
 from __future__ import annotations
@@ -65,14 +66,13 @@ def loop_node_config(args: argparse.Namespace, *, listens: bool) -> Any:
     endpoint, the emulator connects to it and, while the controller is away (a restart),
     retries every 0.1-0.5 s; meanwhile its watchdog holds the plant, as on a lost fieldbus.
     """
-    from afcbench.zenoh_config import DEFAULT_ROUTER_ENDPOINT, Mode, config_from_args, make_config, validate_endpoint
+    from afcbench.zenoh_config import (DEFAULT_ROUTER_ENDPOINT, Mode, ZenohConfigError, config_from_args,
+                                       insert_option, make_config, validate_endpoint)
 
     endpoint = getattr(args, "loop_endpoint", None)
     if endpoint is None:
         return config_from_args(args, Mode.CLIENT)
     if Transport(args.transport) is not Transport.ZENOH:
-        from afcbench.zenoh_config import ZenohConfigError
-
         raise ZenohConfigError("--loop-endpoint is the Zenoh loop's direct link: it needs --transport zenoh")
     validate_endpoint(endpoint, option="--loop-endpoint", listening=listens)
     connect = list(args.connect or [DEFAULT_ROUTER_ENDPOINT])
@@ -83,8 +83,6 @@ def loop_node_config(args: argparse.Namespace, *, listens: bool) -> Any:
         connect.append(endpoint)
     config = make_config(mode=Mode.PEER, connect=connect, listen=listen, config_file=args.zenoh_config)
     if not listens:
-        from afcbench.zenoh_config import insert_option
-
         insert_option(config, "connect/retry", LOOP_RETRY)
         # Do not wait in open() for a controller that is not there yet: retry in the background.
         insert_option(config, "connect/timeout_ms", 500)
