@@ -248,9 +248,10 @@ def register(subparsers: Any) -> None:
     parser.add_argument("--loop-via-router", action="store_true",
                         help="route plant/state and plant/command through the router too (default: a direct "
                              "emulator-controller link on a free loopback port, see --loop-endpoint)")
-    parser.add_argument("--fifo", type=fifo_argument, default="auto", metavar="auto|off|PRIORITY",
-                        help=f"SCHED_FIFO for emulator and controller (default auto: priority {LOOP_FIFO_PRIORITY} "
-                             "with the wall clock when permitted, e.g. as root; never for lockstep)")
+    parser.add_argument("--fifo", type=fifo_argument, default="off", metavar="auto|off|PRIORITY",
+                        help=f"SCHED_FIFO for emulator and controller (default off; auto: priority "
+                             f"{LOOP_FIFO_PRIORITY} with the wall clock when permitted, e.g. as root, never for "
+                             "lockstep). Off by default: on 2 cores it starved a local dashboard and browser")
     parser.add_argument("--watchdog", type=float, default=None, metavar="MS", help="the emulator's watchdog (ms)")
     parser.add_argument("--telemetry-every", type=int, default=1, metavar="N",
                         help="controller telemetry for one sample in N (default 1)")

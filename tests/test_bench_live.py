@@ -242,7 +242,8 @@ def _up_plan(*words: str) -> dict[str, list[str]]:
 def test_up_gives_the_loop_a_direct_link_unless_told_otherwise() -> None:
     from afcbench.rt import LOOP_FIFO_PRIORITY, fifo_permitted
 
-    plan = _up_plan()
+    assert all("--fifo" not in argv for argv in _up_plan().values())  # off unless asked for
+    plan = _up_plan("--fifo", "auto")
     controller, emulator = plan["controller"], plan["emulator"]
     endpoint = controller[controller.index("--loop-endpoint") + 1]
     assert endpoint.startswith("tcp/127.0.0.1:")  # loopback only
@@ -256,7 +257,7 @@ def test_up_gives_the_loop_a_direct_link_unless_told_otherwise() -> None:
 
     routed = _up_plan("--loop-via-router", "--fifo", "off")
     assert all("--loop-endpoint" not in argv and "--fifo" not in argv for argv in routed.values())
-    lockstep = _up_plan("--clock", "lockstep")
+    lockstep = _up_plan("--clock", "lockstep", "--fifo", "auto")
     assert "--fifo" not in lockstep["emulator"] and "--fifo" not in lockstep["controller"]
     explicit = _up_plan("--loop-endpoint", "tcp/127.0.0.1:7600", "--fifo", "20")
     assert explicit["emulator"][explicit["emulator"].index("--loop-endpoint") + 1] == "tcp/127.0.0.1:7600"
