@@ -30,7 +30,7 @@ from afcbench.cli_args import add_scenario_arguments, scenario_from_args
 from afcbench.errors import AfcbenchError
 from afcbench.keys import DEFAULT_BENCH, validate_bench_id
 from afcbench.link.factory import Transport, add_link_arguments, check_link_arguments, link_arguments
-from afcbench.node import stop_on_signals
+from afcbench.node import cpu_latency_argument, stop_on_signals
 from afcbench.rt import LOOP_FIFO_PRIORITY, fifo_argument, loop_fifo_priority
 from afcbench.zenoh_config import DEFAULT_ROUTER_ENDPOINT, validate_endpoint
 
@@ -153,6 +153,8 @@ class Bench:
             children.append(Child("recorder", cli_command(*recorder), str(a.record)))
         fifo = loop_fifo_priority(getattr(a, "fifo", None), clock=a.clock)
         realtime = ["--fifo", str(fifo)] if fifo is not None else []
+        if getattr(a, "cpu_dma_latency", None) is not None:
+            realtime += ["--cpu-dma-latency", str(a.cpu_dma_latency)]
         controller = ["controller", *scenario_args, *common, *link_arguments(a), "--telemetry-every", str(a.telemetry_every),
                       *realtime]
         loop = getattr(a, "loop_endpoint", None)
@@ -252,6 +254,10 @@ def register(subparsers: Any) -> None:
                         help=f"SCHED_FIFO for emulator and controller (default off; auto: priority "
                              f"{LOOP_FIFO_PRIORITY} with the wall clock when permitted, e.g. as root, never for "
                              "lockstep). Off by default: on 2 cores it starved a local dashboard and browser")
+    parser.add_argument("--cpu-dma-latency", type=cpu_latency_argument, default=None, metavar="US",
+                        help="emulator and controller hold the CPUs' wake-up latency at US microseconds "
+                             "(/dev/cpu_dma_latency; 0: idle CPUs poll, as cyclictest does; needs root). "
+                             "Default: not asked (docs/bench.md: on a VM it can cost more than it saves)")
     parser.add_argument("--watchdog", type=float, default=None, metavar="MS", help="the emulator's watchdog (ms)")
     parser.add_argument("--telemetry-every", type=int, default=1, metavar="N",
                         help="controller telemetry for one sample in N (default 1)")

@@ -26,7 +26,7 @@ from afcbench.errors import TransportError
 from afcbench.keys import DEFAULT_BENCH, Key, key_expr, validate_bench_id
 from afcbench.zenoh_config import add_cli_arguments, open_session
 
-__all__ = ["BenchNode", "add_node_arguments", "bench_id_argument", "add_realtime_arguments", "stop_after", "stop_on_signals", "write_json"]
+__all__ = ["BenchNode", "add_node_arguments", "bench_id_argument", "add_realtime_arguments", "cpu_latency_argument", "stop_after", "stop_on_signals", "write_json"]
 
 _log = logging.getLogger(__name__)
 
@@ -44,6 +44,20 @@ def add_realtime_arguments(parser: argparse.ArgumentParser) -> None:
     group.add_argument("--cpu", type=int, default=None, help="pin the loop to this CPU")
     group.add_argument("--fifo", type=int, default=None, metavar="PRIORITY",
                        help="SCHED_FIFO priority 1-99 (needs the privilege; skipped with a warning otherwise)")
+    group.add_argument("--cpu-dma-latency", type=cpu_latency_argument, default=None, metavar="US",
+                       help="hold the CPUs' wake-up latency at US microseconds while running (0: idle CPUs poll; "
+                            "/dev/cpu_dma_latency, needs root; skipped with a warning otherwise)")
+
+
+def cpu_latency_argument(text: str) -> int:
+    """``--cpu-dma-latency``: a whole number of microseconds, 0 or more."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a whole number of microseconds") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"{value} us: the wake-up latency must be >= 0")
+    return value
 
 
 def stop_after(stop: threading.Event, seconds: float | None) -> None:

@@ -14,6 +14,7 @@ import gc
 import logging
 import math
 import os
+import struct
 import threading
 import time
 from abc import ABC, abstractmethod
@@ -35,6 +36,7 @@ __all__ = [
     "loop_fifo_priority",
     "SimulatedClock",
     "WallClock",
+    "cpu_latency_request",
     "gc_frozen",
     "try_realtime",
 ]
@@ -327,6 +329,41 @@ def loop_fifo_priority(choice: int | str | None, *, clock: str) -> int | None:
     if choice == "auto":
         return LOOP_FIFO_PRIORITY if clock == "wall" and fifo_permitted() else None
     return int(choice)
+
+
+CPU_DMA_LATENCY = "/dev/cpu_dma_latency"
+"""the kernel's PM QoS interface for the wake-up latency of every CPU"""
+
+
+@contextlib.contextmanager
+def cpu_latency_request(max_us: int | None) -> Iterator[bool]:
+    """While the context lasts, ask the kernel (PM QoS, ``/dev/cpu_dma_latency``) to keep
+    every CPU's wake-up from idle within ``max_us``: 0 keeps idle CPUs polling instead of
+    halting, as cyclictest does by default and tuned's latency-performance profile does.
+
+    Best effort, never required: None asks nothing; without the privilege (root) it
+    logs a warning and yields False. The request ends when the context (or the process)
+    does. It costs power, and on a virtual machine it can cost more than it saves:
+    polling vCPUs look busy to the hypervisor (docs/bench.md has this host's figures).
+    """
+    if max_us is None:
+        yield False
+        return
+    if max_us < 0:
+        raise ValueError(f"the CPU wake-up latency must be >= 0 us, got {max_us}")
+    try:
+        fd = os.open(CPU_DMA_LATENCY, os.O_WRONLY)
+    except OSError as err:
+        _log.warning("cannot ask for a CPU wake-up latency of %d us (%s: %s); continuing without",
+                     max_us, CPU_DMA_LATENCY, err.strerror)
+        yield False
+        return
+    try:
+        os.write(fd, struct.pack("i", max_us))
+        _log.info("CPU wake-up latency held at %d us (%s)", max_us, CPU_DMA_LATENCY)
+        yield True
+    finally:
+        os.close(fd)
 
 
 def _threads() -> list[int]:

@@ -14,7 +14,7 @@ from afcbench.link.factory import add_link_arguments, loop_node_config, open_con
 from afcbench.link.zenoh import SupervisoryChannel
 from afcbench.messages import ParamsPut, ReferencePut
 from afcbench.node import BenchNode, add_node_arguments, add_realtime_arguments, stop_after, stop_on_signals, write_json
-from afcbench.rt import try_realtime
+from afcbench.rt import cpu_latency_request, try_realtime
 from controller.loop import ControlLoop
 
 __all__ = ["register", "run"]
@@ -65,7 +65,8 @@ def run(args: argparse.Namespace) -> int:
                          scenario.controller.scheme, scenario.controller.Ts, node.bench)
             try_realtime(cpu=args.cpu, fifo_priority=args.fifo)
             stop_after(stop, args.duration)
-            totals = loop.run(stop)
+            with cpu_latency_request(args.cpu_dma_latency):
+                totals = loop.run(stop)
         finally:
             puts.close()
             link.close()

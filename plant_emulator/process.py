@@ -14,7 +14,7 @@ from afcbench.link.factory import Transport, add_link_arguments, loop_node_confi
 from afcbench.link.zenoh import SupervisoryChannel
 from afcbench.messages import FrictionPut
 from afcbench.node import BenchNode, add_node_arguments, add_realtime_arguments, stop_after, stop_on_signals, write_json
-from afcbench.rt import try_realtime
+from afcbench.rt import cpu_latency_request, try_realtime
 from plant_emulator.emulator import ClockMode, Emulator, EmulatorOptions, default_watchdog_s
 
 __all__ = ["register", "run"]
@@ -79,7 +79,8 @@ def run(args: argparse.Namespace) -> int:
             )
             try_realtime(cpu=args.cpu, fifo_priority=args.fifo)
             stop_after(stop, args.duration)
-            totals = emulator.run(stop)
+            with cpu_latency_request(args.cpu_dma_latency):
+                totals = emulator.run(stop)
         finally:
             friction.close()
             link.close()

@@ -130,6 +130,9 @@ def register(subparsers: Any) -> None:
     from afcbench.commands import bench_loop
 
     bench_loop.add_parser(benches, run=_run)
+    from afcbench.commands import bench_host
+
+    bench_host.add_parser(benches, run=_run)
     from afcbench.commands import bench_fleet
 
     bench_fleet.add_parser(benches, run=_run)

@@ -5,7 +5,9 @@ host's network namespace: it creates a temporary namespace (``ip netns add``, ``
 with multicast on and the route ``239.0.0.0/8 dev lo``; needs root), runs itself inside
 it, and deletes it afterwards — unless it already runs inside a named namespace.
 ``--baseline`` measures the Zenoh link the same way right after, in the same namespace,
-and reports both beside the load average.
+and reports both beside the load average. ``--floor`` then measures what the host and
+transport give a loop that does no work (``afcbench bench host``) and says whether the
+issue's target is within reach above that floor.
 """
 
 from __future__ import annotations
@@ -24,10 +26,16 @@ from typing import Any
 
 from afcbench.errors import TransportError
 from afcbench.link.factory import Transport, add_link_arguments, link_arguments
+from afcbench.node import cpu_latency_argument
 from afcbench.rt import fifo_argument, loop_fifo_priority
 
 __all__ = ["add_parser", "bench_loop"]
 
+_LIMITS: dict[Transport, dict[str, Any]] = {
+    Transport.ZENOH: {"p99_us": 500.0, "misses": {400.0: 0.0, 1000.0: 0.001}, "lockstep": 3_000},
+    Transport.CAN: {"p99_us": 250.0, "misses": {1000.0: 0.001}, "lockstep": 10_000},
+}
+"""the issues' targets as numbers: latency p99, the miss ratio allowed at a rate, lockstep steps/s"""
 _TARGETS = {
     Transport.ZENOH: {"400 Hz": "no miss in 60 s, p99 <= 500 us", "1 kHz": "misses <= 0.1 %, p99 <= 500 us",
                       "lockstep": ">= 3000 steps/s"},
@@ -42,9 +50,9 @@ def bench_loop(args: argparse.Namespace) -> dict[str, Any]:
     from afcbench.launcher import choose_loop_endpoint, free_tcp_endpoint
     from afcbench.link.can import network_namespace_name
 
-    multicast = Transport(args.transport) is Transport.CAN and args.can_interface == "udp_multicast"
-    if multicast and network_namespace_name() is None:
-        return _in_own_namespace(args)
+    if needs_own_namespace(args):
+        return in_own_namespace(["bench", "loop", *_argv(args)], timeout_s=3 * args.duration + 180
+                                + (3 * args.floor_duration + 120 if args.floor else 0))
     choose_loop_endpoint(args, via_router=args.via_router)  # as `afcbench up` does
     result = _measure(args, link_words=link_arguments(args))
     if args.baseline:
@@ -53,10 +61,46 @@ def bench_loop(args: argparse.Namespace) -> dict[str, Any]:
         else:
             result["zenoh_baseline"] = _measure(args, link_words=["--transport", Transport.ZENOH.value,
                                                                   "--loop-endpoint", free_tcp_endpoint()])
+    if args.floor:
+        _add_floor(result, args)
     result["network_namespace"] = network_namespace_name()
     result["cpus"] = os.cpu_count()
     result["load_average"] = [round(x, 2) for x in os.getloadavg()]
     return result
+
+
+def _argv(args: argparse.Namespace) -> list[str]:
+    return ["--rate", repr(args.rate), "--duration", repr(args.duration), "--clock", args.clock,
+            "--scenario", args.scenario, *link_arguments(args), *(["--baseline"] if args.baseline else []),
+            *(["--floor", "--floor-duration", repr(args.floor_duration)] if args.floor else []),
+            *(["--via-router"] if args.via_router else []),
+            "--fifo", str(args.fifo), "--telemetry-every", str(args.telemetry_every),
+            *(["--cpu-dma-latency", str(args.cpu_dma_latency)] if args.cpu_dma_latency is not None else [])]
+
+
+def _add_floor(result: dict[str, Any], args: argparse.Namespace) -> None:
+    """``bench host`` at the loop's rate, link and scheduling, and whether the issue's
+    target is within reach above it (:func:`afcbench.host_floor.floor_verdict`)."""
+    from afcbench.commands.bench_host import floor_of
+    from afcbench.host_floor import floor_verdict
+
+    transport = Transport(args.transport)
+    floor = result["floor"] = floor_of(args, duration_s=args.floor_duration)
+    limits = _LIMITS[transport]
+    miss_limit = None if args.clock == "lockstep" else limits["misses"].get(args.rate)
+    reachable, reasons = floor_verdict(clock=args.clock, rate_hz=args.rate, p99_limit_us=limits["p99_us"],
+                                       miss_limit=miss_limit, lockstep_target=limits["lockstep"], floor=floor)
+    result["target_reachable_here"] = reachable
+    result["out_of_reach_because"] = reasons
+
+
+def needs_own_namespace(args: argparse.Namespace) -> bool:
+    """True for udp_multicast outside a named network namespace: the benchmark then runs
+    itself inside a temporary one (:func:`in_own_namespace`)."""
+    from afcbench.link.can import network_namespace_name
+
+    multicast = Transport(args.transport) is Transport.CAN and args.can_interface == "udp_multicast"
+    return multicast and network_namespace_name() is None
 
 
 def _ip(*words: str) -> None:
@@ -69,7 +113,7 @@ def _ip(*words: str) -> None:
 def _multicast_namespace() -> Iterator[str]:
     """A temporary network namespace with multicast on its loopback only; deleted on exit."""
     if os.geteuid() != 0:
-        raise TransportError("bench loop --can-interface udp_multicast runs the bench in a network namespace of "
+        raise TransportError("a benchmark with --can-interface udp_multicast runs in a network namespace of "
                              "its own and creating one needs root (ip netns add); it never runs udp_multicast "
                              "in the default namespace")
     name = f"afcbench-loop-{os.getpid()}"
@@ -82,13 +126,11 @@ def _multicast_namespace() -> Iterator[str]:
         _ip("netns", "delete", name)
 
 
-def _in_own_namespace(args: argparse.Namespace) -> dict[str, Any]:
-    argv = ["bench", "loop", "--rate", repr(args.rate), "--duration", repr(args.duration), "--clock", args.clock,
-            "--scenario", args.scenario, *link_arguments(args), *(["--baseline"] if args.baseline else []),
-            "--fifo", str(args.fifo), "--telemetry-every", str(args.telemetry_every)]
+def in_own_namespace(argv: list[str], *, timeout_s: float) -> dict[str, Any]:
+    """``afcbench ARGV`` (a benchmark printing JSON) inside a temporary multicast namespace."""
     with _multicast_namespace() as name:
         done = subprocess.run(["ip", "netns", "exec", name, sys.executable, "-m", "afcbench.cli", *argv],
-                              capture_output=True, text=True, timeout=3 * args.duration + 180, check=False)
+                              capture_output=True, text=True, timeout=timeout_s, check=False)
     if done.returncode != 0:
         raise TransportError(f"the benchmark inside namespace {name} failed: {done.stderr.strip()[-2000:]}")
     result: dict[str, Any] = json.loads(done.stdout)
@@ -107,7 +149,8 @@ def _measure(args: argparse.Namespace, *, link_words: list[str]) -> dict[str, An
     scenario = [args.scenario, *overrides]
     fifo = loop_fifo_priority(args.fifo, clock=args.clock)
     common = ["--bench", "benchloop", "--connect", endpoint, *link_words,
-              *(["--fifo", str(fifo)] if fifo is not None else [])]
+              *(["--fifo", str(fifo)] if fifo is not None else []),
+              *(["--cpu-dma-latency", str(args.cpu_dma_latency)] if args.cpu_dma_latency is not None else [])]
 
     def cli(*words: str) -> list[str]:
         return [sys.executable, "-m", "afcbench.cli", "-q", *words]
@@ -142,6 +185,7 @@ def _measure(args: argparse.Namespace, *, link_words: list[str]) -> dict[str, An
         "transport": transport.value,
         "link": " ".join(link_words),
         "sched_fifo": fifo,
+        "cpu_dma_latency_us": args.cpu_dma_latency,
         "telemetry_every": args.telemetry_every,
         "loop_path": ("can bus" if transport is Transport.CAN else
                       "direct peer-to-peer" if "--loop-endpoint" in link_words else "via the router"),
@@ -171,17 +215,17 @@ def _target_met(transport: Transport, args: argparse.Namespace, totals: dict[str
     """Whether this run meets the issue's target for its transport, clock and rate (None:
     no target names this rate). The 400 Hz target is stated for 60 s; a shorter run that
     meets it is reported as met for its own length."""
-    p99_limit_us = 250.0 if transport is Transport.CAN else 500.0
-    p99 = totals["latency_p99_us"]
+    limits = _LIMITS[transport]
     if args.clock == "lockstep":
-        return bool(totals["rate_hz"] >= (10_000 if transport is Transport.CAN else 3_000))
+        return bool(totals["rate_hz"] >= limits["lockstep"])
+    miss_limit = limits["misses"].get(args.rate)
+    if miss_limit is None:
+        return None
+    p99 = totals["latency_p99_us"]
     if p99 is None:
         return False
-    if transport is Transport.ZENOH and args.rate == 400:
-        return bool(totals["deadline_misses"] == 0 and p99 <= p99_limit_us)
-    if args.rate == 1000:
-        return bool(totals["miss_ratio"] <= 0.001 and p99 <= p99_limit_us)
-    return None
+    misses_ok = totals["deadline_misses"] == 0 if miss_limit == 0 else totals["miss_ratio"] <= miss_limit
+    return bool(misses_ok and p99 <= limits["p99_us"])
 
 
 def _children_cpu_s() -> float:
@@ -204,9 +248,17 @@ def add_parser(benches: Any, *, run: Callable[[argparse.Namespace], int]) -> Non
     loop.add_argument("--baseline", action="store_true",
                       help="also measure a baseline the same way, right after: the loop through the router "
                            "(zenoh), or the direct Zenoh loop (can)")
+    loop.add_argument("--floor", action="store_true",
+                      help="then measure the host's floor (`bench host`: the timer alone, bare round trips over "
+                           "the same transport) and say whether the target is within reach above it")
+    loop.add_argument("--floor-duration", type=float, default=10.0, metavar="S",
+                      help="seconds for each part of --floor (default 10)")
     loop.add_argument("--telemetry-every", type=int, default=1, metavar="N",
                       help="controller telemetry for one sample in N, as `afcbench up --telemetry-every` (default 1)")
     loop.add_argument("--fifo", type=fifo_argument, default="auto", metavar="auto|off|PRIORITY",
                       help="SCHED_FIFO for emulator and controller, as `afcbench up --fifo` (default auto)")
+    loop.add_argument("--cpu-dma-latency", type=cpu_latency_argument, default=None, metavar="US",
+                      help="emulator and controller hold the CPUs' wake-up latency at US us, as `afcbench up "
+                           "--cpu-dma-latency` (default: not asked)")
     loop.add_argument("--scenario", default="servo-bench", help="scenario run by the bench (default servo-bench)")
     loop.set_defaults(func=run, bench_func=bench_loop)

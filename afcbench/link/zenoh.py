@@ -48,6 +48,7 @@ __all__ = [
     "ZenohPlantLink",
     "declare_alive",
     "list_alive",
+    "loop_callback",
     "publish_time_ns",
 ]
 
@@ -57,6 +58,15 @@ _JSON = zenoh.Encoding.APPLICATION_JSON
 _ROLE_RE = re.compile(r"^[A-Za-z0-9_\-]+$")
 SUPERVISORY_KEYS: tuple[Key, ...] = (Key.FRICTION, Key.PARAMS, Key.REFERENCE)
 _SUPERVISORY_TYPES = (FrictionPut, ParamsPut, ReferencePut)
+
+
+def loop_callback(function: Callable[[zenoh.Sample], None]) -> zenoh.handlers.Callback:
+    """A subscriber callback run on zenoh's receiving thread itself (``indirect=False``),
+    not handed to a Python thread of the binding first: one thread wake-up less per
+    message. Measured (bench loop, same minutes): lockstep 3,016-3,350 steps/s against
+    2,965-3,150; at 400 Hz p50 490-523 us against 559-590 us. For the loop's keys only,
+    whose callbacks are short; zenoh's receiving thread waits while one runs."""
+    return zenoh.handlers.Callback(function, indirect=False)
 
 
 def publish_time_ns(sample: zenoh.Sample) -> int | None:
@@ -82,7 +92,7 @@ class _ZenohEnd:
                 congestion_control=zenoh.CongestionControl.DROP,
                 priority=zenoh.Priority.REAL_TIME,
             )
-            self.subscriber = session.declare_subscriber(key_expr(bench, receive), self._on_sample)
+            self.subscriber = session.declare_subscriber(key_expr(bench, receive), loop_callback(self._on_sample))
         except zenoh.ZError as err:
             raise TransportError(f"cannot declare {send.value}/{receive.value} on bench {bench}: {err}") from err
 
