@@ -9,6 +9,7 @@ whole-run latencies are kept too (bounded), for the final summary a benchmark re
 from __future__ import annotations
 
 import math
+import time
 from dataclasses import dataclass
 from typing import Any
 
@@ -37,6 +38,8 @@ class RunTotals:
     watchdog_faults: int
     startup_samples: int = 0
     """samples taken before the loop closed (no command yet): not deadline misses"""
+    cpu_s: float = 0.0
+    """CPU seconds of this process, all threads, while the loop ran (no start-up)"""
 
     def as_dict(self) -> dict[str, Any]:
         return {k: (None if isinstance(v, float) and math.isnan(v) else v) for k, v in self.__dict__.items()}
@@ -48,6 +51,7 @@ class StatsWindow:
     def __init__(self, *, role: str, start_ns: int, period_s: float = 1.0, run_capacity: int = 2_000_000) -> None:
         self.role = role
         self._start_ns = start_ns
+        self._start_cpu_s = time.process_time()
         self._period_ns = int(period_s * NS_PER_S)
         self._window_start_ns = start_ns
         self._next_due_ns = start_ns + self._period_ns
@@ -117,6 +121,7 @@ class StatsWindow:
             rejected=rejected,
             watchdog_faults=watchdog_faults,
             startup_samples=self.startup_samples,
+            cpu_s=time.process_time() - self._start_cpu_s,
         )
 
 

@@ -315,13 +315,13 @@ def floor_verdict(*, clock: str, rate_hz: float, p99_limit_us: float, miss_limit
         reasons.append(f"a bare {paced['path']} round trip has p99 {paced['latency_p99_us']:.0f} us, above the "
                        f"{p99_limit_us:.0f} us target, before any loop work")
     if miss_limit is not None:
-        for what, ratio, count in (("the emulator's timer alone woke", timer["late_over_period_ratio"],
-                                    timer["late_over_period"]),
-                                   (f"a bare {paced['path']} round trip took", paced["over_period_ratio"],
-                                    paced["over_period"])):
+        for what, ratio, count in (("the emulator's timer alone woke more than one period late",
+                                    timer["late_over_period_ratio"], timer["late_over_period"]),
+                                   (f"a bare {paced['path']} round trip took longer than one period",
+                                    paced["over_period_ratio"], paced["over_period"])):
             if ratio > miss_limit:
-                reasons.append(f"{what} more than one period late {count} times ({100 * ratio:.3f} %) at "
-                               f"{rate_hz:g} Hz, over the allowed {100 * miss_limit:g} %")
+                reasons.append(f"{what} {count} times ({100 * ratio:.3f} %) at {rate_hz:g} Hz, over the "
+                               f"allowed {100 * miss_limit:g} %")
     return not reasons, reasons
 
 

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 import numpy as np
 
 __all__ = [
+    "CPU_DMA_LATENCY",
     "LOOP_FIFO_PRIORITY",
     "Clock",
     "DeadlineTimer",

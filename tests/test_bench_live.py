@@ -262,6 +262,13 @@ def test_up_gives_the_loop_a_direct_link_unless_told_otherwise() -> None:
     explicit = _up_plan("--loop-endpoint", "tcp/127.0.0.1:7600", "--fifo", "20")
     assert explicit["emulator"][explicit["emulator"].index("--loop-endpoint") + 1] == "tcp/127.0.0.1:7600"
     assert explicit["emulator"][explicit["emulator"].index("--fifo") + 1] == "20"
+    assert all("--cpu-dma-latency" not in argv for argv in explicit.values())  # not asked unless told
+    held = _up_plan("--cpu-dma-latency", "0")
+    for name, argv in held.items():
+        if name in ("emulator", "controller"):
+            assert argv[argv.index("--cpu-dma-latency") + 1] == "0"
+        else:
+            assert "--cpu-dma-latency" not in argv
 
 
 def test_bench_loop_measures_the_direct_link_beside_the_router_path() -> None:
@@ -284,3 +291,5 @@ def test_bench_loop_measures_the_direct_link_beside_the_router_path() -> None:
         assert isinstance(run["target_met"], bool)
         assert run["target_met"] == (run["deadline_misses"] == 0 and run["latency_p99_us"] <= 500)
         assert run["startup_samples"] >= 0
+        # The loop's own CPU (emulator + controller while running) is part of all processes' CPU.
+        assert 0 < run["cpu_us_per_sample_loop"] <= run["cpu_us_per_sample_all_processes"]

@@ -16,6 +16,8 @@ import pytest
 from conftest import ROOT
 
 from afcbench.rt import (
+    CPU_DMA_LATENCY,
+    cpu_latency_request,
     DeadlineTimer,
     LatencyStats,
     SimulatedClock,
@@ -258,3 +260,34 @@ def test_fifo_argument_rejects_nonsense(text: str) -> None:
     with pytest.raises(argparse.ArgumentTypeError):
         fifo_argument(text)
     assert fifo_argument("auto") == "auto" and fifo_argument("off") == "off" and fifo_argument("99") == 99
+
+
+def _cpu_latency_target_us() -> int:
+    with open(CPU_DMA_LATENCY, "rb") as device:  # the kernel's current target, a 32-bit int
+        return int.from_bytes(device.read(4), sys.byteorder, signed=True)
+
+
+def test_cpu_latency_request_holds_the_target_only_while_it_lasts() -> None:
+    if not os.access(CPU_DMA_LATENCY, os.R_OK | os.W_OK):
+        pytest.skip(f"{CPU_DMA_LATENCY} needs root here")
+    before = _cpu_latency_target_us()
+    with cpu_latency_request(7) as held:
+        assert held is True
+        assert _cpu_latency_target_us() == min(7, before)
+    assert _cpu_latency_target_us() == before
+
+
+def test_cpu_latency_request_asks_nothing_for_none_and_refuses_nonsense() -> None:
+    with cpu_latency_request(None) as held:
+        assert held is False
+    with pytest.raises(ValueError, match=">= 0 us"), cpu_latency_request(-1):
+        pass
+
+
+def test_cpu_latency_request_without_the_device_warns_and_continues(
+        monkeypatch: pytest.MonkeyPatch, caplog: pytest.LogCaptureFixture, tmp_path) -> None:
+    # A device that cannot be opened (as without root): the loop runs on, with a warning.
+    monkeypatch.setattr("afcbench.rt.CPU_DMA_LATENCY", str(tmp_path / "absent" / "cpu_dma_latency"))
+    with caplog.at_level(logging.WARNING), cpu_latency_request(0) as held:
+        assert held is False
+    assert "cannot ask for a CPU wake-up latency of 0 us" in caplog.text

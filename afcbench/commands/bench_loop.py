@@ -206,6 +206,8 @@ def _measure(args: argparse.Namespace, *, link_words: list[str]) -> dict[str, An
         "controller_compute_p50_us": controller_totals.get("latency_p50_us"),
         "controller_compute_p99_us": controller_totals.get("latency_p99_us"),
         "cpu_us_per_sample_all_processes": round(1e6 * cpu_s / max(emulator_totals["samples"], 1), 1),
+        "cpu_us_per_sample_loop": round(1e6 * (emulator_totals.get("cpu_s", 0.0) + controller_totals.get("cpu_s", 0.0))
+                                        / max(emulator_totals["samples"], 1), 1),
         "targets": _TARGETS[transport],
         "target_met": _target_met(transport, args, emulator_totals),
     }
