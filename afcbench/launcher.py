@@ -155,6 +155,8 @@ class Bench:
         realtime = ["--fifo", str(fifo)] if fifo is not None else []
         if getattr(a, "cpu_dma_latency", None) is not None:
             realtime += ["--cpu-dma-latency", str(a.cpu_dma_latency)]
+        if a.clock == "lockstep":  # a lockstep run is complete: observers get every message, the loop waits
+            realtime.append("--lossless")
         controller = ["controller", *scenario_args, *common, *link_arguments(a), "--telemetry-every", str(a.telemetry_every),
                       *realtime]
         loop = getattr(a, "loop_endpoint", None)

@@ -26,7 +26,7 @@ from afcbench.errors import TransportError
 from afcbench.keys import DEFAULT_BENCH, Key, key_expr, validate_bench_id
 from afcbench.zenoh_config import add_cli_arguments, open_session
 
-__all__ = ["BenchNode", "add_node_arguments", "bench_id_argument", "add_realtime_arguments", "cpu_latency_argument", "stop_after", "stop_on_signals", "write_json"]
+__all__ = ["BenchNode", "add_node_arguments", "bench_id_argument", "add_lossless_argument", "add_realtime_arguments", "cpu_latency_argument", "stop_after", "stop_on_signals", "write_json"]
 
 _log = logging.getLogger(__name__)
 
@@ -58,6 +58,14 @@ def cpu_latency_argument(text: str) -> int:
     if value < 0:
         raise argparse.ArgumentTypeError(f"{value} us: the wake-up latency must be >= 0")
     return value
+
+
+def add_lossless_argument(parser: argparse.ArgumentParser) -> None:
+    """``--lossless`` for a loop process: what its publishers do when a subscriber is slow."""
+    parser.add_argument("--lossless", action="store_true",
+                        help="publish with block congestion control: every subscriber (recorder, dashboard, "
+                             "tests) gets every message and the loop waits for a slow one; `afcbench up` sets "
+                             "it with --clock lockstep. Default: drop, the loop never waits")
 
 
 def stop_after(stop: threading.Event, seconds: float | None) -> None:
@@ -101,10 +109,12 @@ def stop_on_signals(stop: threading.Event) -> Iterator[threading.Event]:
 class BenchNode:
     """One process's presence on a bench: session, ``alive/<role>`` token, publishers."""
 
-    def __init__(self, *, role: str, bench: str, config: zenoh.Config) -> None:
+    def __init__(self, *, role: str, bench: str, config: zenoh.Config, lossless: bool = False) -> None:
         from afcbench.link.zenoh import declare_alive
 
         self.role = role
+        self.lossless = lossless
+        """publishers block for slow subscribers instead of dropping (lockstep)"""
         self.bench = validate_bench_id(bench)
         self.session = open_session(config)
         self._publishers: dict[Key, zenoh.Publisher] = {}
@@ -115,13 +125,15 @@ class BenchNode:
             raise
 
     def publisher(self, key: Key) -> zenoh.Publisher:
+        from afcbench.link.zenoh import congestion_control
+
         publisher = self._publishers.get(key)
         if publisher is None:
             publisher = self._publishers[key] = self.session.declare_publisher(
                 key_expr(self.bench, key),
                 encoding=zenoh.Encoding.APPLICATION_JSON,
                 express=True,
-                congestion_control=zenoh.CongestionControl.DROP,
+                congestion_control=congestion_control(lossless=self.lossless),
             )
         return publisher
 

@@ -13,7 +13,7 @@ from afcbench.keys import Key
 from afcbench.link.factory import add_link_arguments, loop_node_config, open_controller_link
 from afcbench.link.zenoh import SupervisoryChannel
 from afcbench.messages import ParamsPut, ReferencePut
-from afcbench.node import BenchNode, add_node_arguments, add_realtime_arguments, stop_after, stop_on_signals, write_json
+from afcbench.node import BenchNode, add_lossless_argument, add_node_arguments, add_realtime_arguments, stop_after, stop_on_signals, write_json
 from afcbench.rt import cpu_latency_request, try_realtime
 from controller.loop import ControlLoop
 
@@ -37,6 +37,7 @@ def register(subparsers: Any) -> None:
                         help="write the whole run's timing figures to FILE at exit")
     add_link_arguments(parser)
     add_realtime_arguments(parser)
+    add_lossless_argument(parser)
     add_node_arguments(parser)
     parser.set_defaults(func=run)
 
@@ -47,7 +48,7 @@ def run(args: argparse.Namespace) -> int:
         raise SystemExit("afcbench controller: error: --telemetry-every must be >= 1")
     stop = threading.Event()
     config = loop_node_config(args, listens=True)
-    with BenchNode(role=ROLE, bench=args.bench, config=config) as node, stop_on_signals(stop):
+    with BenchNode(role=ROLE, bench=args.bench, config=config, lossless=args.lossless) as node, stop_on_signals(stop):
         link = open_controller_link(args, session=node.session, bench=node.bench)
         puts = SupervisoryChannel(node.session, bench=node.bench, keys=[Key.PARAMS, Key.REFERENCE])
         try:

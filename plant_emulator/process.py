@@ -13,7 +13,7 @@ from afcbench.keys import Key
 from afcbench.link.factory import Transport, add_link_arguments, loop_node_config, open_plant_link
 from afcbench.link.zenoh import SupervisoryChannel
 from afcbench.messages import FrictionPut
-from afcbench.node import BenchNode, add_node_arguments, add_realtime_arguments, stop_after, stop_on_signals, write_json
+from afcbench.node import BenchNode, add_lossless_argument, add_node_arguments, add_realtime_arguments, stop_after, stop_on_signals, write_json
 from afcbench.rt import cpu_latency_request, try_realtime
 from plant_emulator.emulator import ClockMode, Emulator, EmulatorOptions, default_watchdog_s
 
@@ -39,6 +39,7 @@ def register(subparsers: Any) -> None:
                         help="write the whole run's timing figures to FILE at exit")
     add_link_arguments(parser)
     add_realtime_arguments(parser)
+    add_lossless_argument(parser)
     add_node_arguments(parser)
     parser.set_defaults(func=run)
 
@@ -56,7 +57,7 @@ def run(args: argparse.Namespace) -> int:
     )
     stop = threading.Event()
     config = loop_node_config(args, listens=False)
-    with BenchNode(role=ROLE, bench=args.bench, config=config) as node, stop_on_signals(stop):
+    with BenchNode(role=ROLE, bench=args.bench, config=config, lossless=args.lossless) as node, stop_on_signals(stop):
         link = open_plant_link(args, session=node.session, bench=node.bench)
         friction = SupervisoryChannel(node.session, bench=node.bench, keys=[Key.FRICTION])
         try:

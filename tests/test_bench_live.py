@@ -49,15 +49,14 @@ def test_lockstep_up_reproduces_the_offline_run(procs: Processes, router: int) -
         live = {m.seq: m for m in telemetry.snapshot()}
         published = {m.seq: m for m in states.snapshot()}
     assert len(offline.telemetry) == 3001
-    # The emulator counts every sample answered; this test's own subscription may lose a
-    # message on a loaded host (Zenoh drops rather than stall the loop), so it checks every
-    # sample it saw, and that it saw nearly all of them.
-    assert set(live) <= set(range(3001)) and len(live) >= 0.98 * 3001, len(live)
+    # Lockstep publishes losslessly (block congestion control): this test's subscription,
+    # an observer through the router, gets every sample, the loop waiting for it if need be.
+    missing = sorted(set(range(3001)) - set(live))
+    assert not missing and set(live) == set(range(3001)), f"{len(missing)} telemetry samples lost: {missing[:10]}"
+    assert set(published) == set(range(3001)), f"{3001 - len(published)} states lost"
     for expected in offline.telemetry:
-        if expected.seq in live:
-            assert live[expected.seq] == expected  # bit for bit: same code, same samples
-    assert 3000 in live or 3000 in published
-    assert max(published) == 3000 and published[max(published)].t == pytest.approx(0.3)
+        assert live[expected.seq] == expected  # bit for bit: same code, same samples
+    assert published[3000].t == pytest.approx(0.3)
     assert "emulator: 3001 samples" in up.output()  # every sample answered, in lockstep
 
 
@@ -259,6 +258,9 @@ def test_up_gives_the_loop_a_direct_link_unless_told_otherwise() -> None:
     assert all("--loop-endpoint" not in argv and "--fifo" not in argv for argv in routed.values())
     lockstep = _up_plan("--clock", "lockstep", "--fifo", "auto")
     assert "--fifo" not in lockstep["emulator"] and "--fifo" not in lockstep["controller"]
+    # Lockstep publishes losslessly (observers get every sample); the wall clock never waits.
+    assert "--lossless" in lockstep["emulator"] and "--lossless" in lockstep["controller"]
+    assert all("--lossless" not in argv for argv in plan.values())
     explicit = _up_plan("--loop-endpoint", "tcp/127.0.0.1:7600", "--fifo", "20")
     assert explicit["emulator"][explicit["emulator"].index("--loop-endpoint") + 1] == "tcp/127.0.0.1:7600"
     assert explicit["emulator"][explicit["emulator"].index("--fifo") + 1] == "20"

@@ -150,7 +150,8 @@ def _measure(args: argparse.Namespace, *, link_words: list[str]) -> dict[str, An
     fifo = loop_fifo_priority(args.fifo, clock=args.clock)
     common = ["--bench", "benchloop", "--connect", endpoint, *link_words,
               *(["--fifo", str(fifo)] if fifo is not None else []),
-              *(["--cpu-dma-latency", str(args.cpu_dma_latency)] if args.cpu_dma_latency is not None else [])]
+              *(["--cpu-dma-latency", str(args.cpu_dma_latency)] if args.cpu_dma_latency is not None else []),
+              *(["--lossless"] if lockstep else [])]  # as `afcbench up` runs lockstep
 
     def cli(*words: str) -> list[str]:
         return [sys.executable, "-m", "afcbench.cli", "-q", *words]

@@ -120,7 +120,7 @@ def open_plant_link(args: argparse.Namespace, *, session: Any, bench: str) -> Pl
     if transport is Transport.ZENOH:
         from afcbench.link.zenoh import ZenohPlantLink
 
-        return ZenohPlantLink(session, bench=bench)
+        return ZenohPlantLink(session, bench=bench, lossless=getattr(args, "lossless", False))
     from afcbench.link.can import CanPlantLink
 
     return CanPlantLink(can_bus_config(args))
@@ -132,7 +132,7 @@ def open_controller_link(args: argparse.Namespace, *, session: Any, bench: str) 
     if transport is Transport.ZENOH:
         from afcbench.link.zenoh import ZenohControllerLink
 
-        return ZenohControllerLink(session, bench=bench)
+        return ZenohControllerLink(session, bench=bench, lossless=getattr(args, "lossless", False))
     from afcbench.link.can import CanControllerLink
 
     return CanControllerLink(can_bus_config(args))

@@ -46,6 +46,7 @@ __all__ = [
     "SupervisoryMessage",
     "ZenohControllerLink",
     "ZenohPlantLink",
+    "congestion_control",
     "declare_alive",
     "list_alive",
     "loop_callback",
@@ -58,6 +59,12 @@ _JSON = zenoh.Encoding.APPLICATION_JSON
 _ROLE_RE = re.compile(r"^[A-Za-z0-9_\-]+$")
 SUPERVISORY_KEYS: tuple[Key, ...] = (Key.FRICTION, Key.PARAMS, Key.REFERENCE)
 _SUPERVISORY_TYPES = (FrictionPut, ParamsPut, ReferencePut)
+
+
+def congestion_control(*, lossless: bool) -> zenoh.CongestionControl:
+    """Block for slow subscribers (``lossless``: lockstep, where a run must be complete and
+    may wait for them) or drop (the real-time default: a loop never waits for an observer)."""
+    return zenoh.CongestionControl.BLOCK if lossless else zenoh.CongestionControl.DROP
 
 
 def loop_callback(function: Callable[[zenoh.Sample], None]) -> zenoh.handlers.Callback:
@@ -81,7 +88,8 @@ class _ZenohEnd:
     """The zenoh plumbing shared by both ends: one publisher, one callback subscriber."""
 
     def __init__(
-        self, session: zenoh.Session, *, bench: str, send: Key, receive: Key, link: _LinkBase[Any, Any]
+        self, session: zenoh.Session, *, bench: str, send: Key, receive: Key, link: _LinkBase[Any, Any],
+        lossless: bool = False,
     ) -> None:
         self._link = link
         try:
@@ -89,7 +97,7 @@ class _ZenohEnd:
                 key_expr(bench, send),
                 encoding=_JSON,
                 express=True,
-                congestion_control=zenoh.CongestionControl.DROP,
+                congestion_control=congestion_control(lossless=lossless),
                 priority=zenoh.Priority.REAL_TIME,
             )
             self.subscriber = session.declare_subscriber(key_expr(bench, receive), loop_callback(self._on_sample))
@@ -130,9 +138,9 @@ class _ZenohEnd:
 class ZenohPlantLink(PlantLink):
     """The emulator's end over zenoh: puts ``plant/state``, subscribes ``plant/command``."""
 
-    def __init__(self, session: zenoh.Session, *, bench: str = DEFAULT_BENCH) -> None:
+    def __init__(self, session: zenoh.Session, *, bench: str = DEFAULT_BENCH, lossless: bool = False) -> None:
         super().__init__()
-        self._end = _ZenohEnd(session, bench=bench, send=Key.STATE, receive=Key.COMMAND, link=self)
+        self._end = _ZenohEnd(session, bench=bench, send=Key.STATE, receive=Key.COMMAND, link=self, lossless=lossless)
 
     def _transmit(self, message: PlantState) -> None:
         self._end.put(messages.encode(message))
@@ -150,9 +158,9 @@ class ZenohPlantLink(PlantLink):
 class ZenohControllerLink(ControllerLink):
     """The controller's end over zenoh: puts ``plant/command``, subscribes ``plant/state``."""
 
-    def __init__(self, session: zenoh.Session, *, bench: str = DEFAULT_BENCH) -> None:
+    def __init__(self, session: zenoh.Session, *, bench: str = DEFAULT_BENCH, lossless: bool = False) -> None:
         super().__init__()
-        self._end = _ZenohEnd(session, bench=bench, send=Key.COMMAND, receive=Key.STATE, link=self)
+        self._end = _ZenohEnd(session, bench=bench, send=Key.COMMAND, receive=Key.STATE, link=self, lossless=lossless)
 
     def _transmit(self, message: PlantCommand) -> None:
         self._end.put(messages.encode(message))
