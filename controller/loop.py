@@ -2,9 +2,15 @@
 
 It sees only what a controller on real hardware sees: sampled states arriving over the
 network (the newest wins), and it answers each with a command echoing the state's seq.
-Parameter and reference puts are applied at the next sample. With ``reactive`` it answers from the link's receiving thread (a Zenoh callback),
-saving a thread hand-off per sample. Restarting it mid-run works:
-the compensator starts afresh on the plant time of the first state it receives.
+Parameter and reference puts are applied at the next sample. With ``reactive`` it answers
+from the link's receiving thread (a Zenoh callback), saving a thread hand-off per sample.
+Restarting it mid-run works: the compensator starts afresh on the plant time of the first
+state it receives.
+
+A state it has already answered (the same ``seq`` again: a lockstep emulator republishes
+the pending state when its command is late) gets the same command again, and Algorithm 1
+is not stepped a second time on one sample — that would move ``kc_hat`` and the reference
+filter, and a lockstep run would no longer be the offline one.
 """
 
 from __future__ import annotations
@@ -63,6 +69,9 @@ class ControlLoop:
         self._reactive = reactive
         self.clock = clock or WallClock()
         self.last_seq: int | None = None
+        self.last_command: PlantCommand | None = None
+        self.repeated_states = 0
+        """states answered again with their earlier command (republished by the emulator)"""
         self.last_state_ns = 0
         self.totals: RunTotals | None = None
 
@@ -81,10 +90,18 @@ class ControlLoop:
 
     def _answer(self, state: PlantState, received_ns: int, stats: StatsWindow) -> None:
         """One sample: puts, Algorithm 1, the command, then telemetry."""
+        if state.seq == self.last_seq and self.last_command is not None:
+            self.link.publish_command(self.last_command)
+            self.repeated_states += 1
+            if self.repeated_states == 1:
+                _log.info("state %d came again (republished by the emulator): answered with the same command; "
+                          "further repeats are counted silently", state.seq)
+            return
         compensator = self.compensator
         self._apply_puts(state.t)
         u = compensator.step(state.t, state.position, state.velocity)
-        self.link.publish_command(PlantCommand(t=state.t, u=u, seq=state.seq))
+        command = self.last_command = PlantCommand(t=state.t, u=u, seq=state.seq)
+        self.link.publish_command(command)
         stats.latency(self.clock.now_ns() - received_ns)
         stats.sample()
         if self.last_seq is not None and state.seq > self.last_seq + 1:

@@ -60,6 +60,43 @@ def test_lockstep_up_reproduces_the_offline_run(procs: Processes, router: int) -
     assert "emulator: 3001 samples" in up.output()  # every sample answered, in lockstep
 
 
+def test_a_frozen_recorder_stalls_a_lockstep_run_but_never_changes_it(procs: Processes, router: int,
+                                                                       tmp_path: Path) -> None:
+    """Lockstep publishes losslessly, so a recorder that stops reading (SIGSTOP) holds the
+    loop up — the emulator republishes its pending state meanwhile — until Zenoh closes the
+    recorder's session; the run then completes, every sample still the offline one (a
+    republished state is not stepped twice), and the observers that are alive get the run's
+    end. Samples in flight when the router gives up on the frozen recorder can be lost to
+    the other observers too (seen here: none, or a block of 10,000), so this test does not
+    ask for all of them."""
+    overrides = ["--set", "duration=2", "--run", "P = 5"]
+    scenario = load_scenario("paper-fig6", overrides=["duration=2"]).runs()[1]
+    offline = TelemetrySink()
+    simulate_run(scenario, sink=offline)
+    recorder = procs.start("record", "record", "--out", str(tmp_path / "frozen.mcap"), "--bench", "fz",
+                           "--connect", endpoint(router))
+    wait_until(lambda: "recording bench fz" in recorder.output(), timeout=30, what="the recorder")
+    recorder.signal(signal.SIGSTOP)
+    try:
+        with client(router) as session:
+            telemetry = Collector(session, "fz", Key.TELEMETRY)
+            up = procs.start("up", "up", "paper-fig6", *overrides, "--headless", "--clock", "lockstep",
+                             "--bench", "fz", "--connect", endpoint(router))
+            assert up.wait(180) == 0, up.output()
+            live = {m.seq: m for m in telemetry.snapshot()}
+    finally:
+        recorder.signal(signal.SIGCONT)
+    assert len(offline.telemetry) == 20001
+    assert "emulator: 20001 samples" in up.output()  # every sample answered
+    # The loop's own links to the router outlast the router's patience with the frozen
+    # recorder (--lossless: 60 s against 5 s), so the end of the run reaches the live observer.
+    tail = sorted(set(range(19_501, 20_001)) - set(live))
+    assert not tail, f"{len(tail)} of the last 500 samples lost: {tail[:10]}"
+    for expected in offline.telemetry:
+        if expected.seq in live:
+            assert live[expected.seq] == expected, expected.seq  # no sample stepped twice
+
+
 def _run_wall(procs: Processes, router: int, bench: str, *extra: str) -> tuple[list[Telemetry], list[PlantState], list[BenchStats]]:
     with client(router) as session:
         telemetry = Collector(session, bench, Key.TELEMETRY)

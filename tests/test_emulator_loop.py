@@ -78,3 +78,44 @@ def test_wall_clock_watchdog_trips_and_resumes() -> None:
         stop.set()
         thread.join(5)
     assert any(s.fault for s in stats) and stats[-1].watchdog_faults >= 1
+
+
+def test_a_state_that_comes_again_gets_the_same_command_and_no_second_step() -> None:
+    """A lockstep emulator republishes the pending state when its command is late (a
+    controller held up by a slow observer): Algorithm 1 must not run twice on one sample."""
+    from afcbench import messages
+    from afcbench.keys import Key
+    from afcbench.messages import PlantState
+    from controller.compensator import Compensator, CompensatorConfig
+    from afcbench.reference import Reference
+
+    scenario = load_scenario("paper-fig3", overrides=[("duration", 0.01)]).runs()[1]
+    plant_link, controller_link, wire = memory_pair()
+    telemetry: list[Telemetry] = []
+    loop = ControlLoop(scenario, link=controller_link, puts=lambda: [], publish_telemetry=telemetry.append,
+                       publish_stats=lambda _s: None, reactive=True)
+    stop = threading.Event()
+    thread = threading.Thread(target=loop.run, args=(stop,), daemon=True)
+    thread.start()
+    commands: list[PlantCommand] = []
+    plant_link.set_listener(commands.append)
+    states = [PlantState(t=k * 1e-4, position=0.01 * k, velocity=0.1, friction_force=0.0, friction_level=1.0,
+                         stuck=False, seq=k) for k in range(3)]
+    try:
+        deadline = time.monotonic() + 5
+        while not wire.has_receiver(Key.STATE) or controller_link._listener is None:  # the loop is listening
+            assert time.monotonic() < deadline
+            time.sleep(0.001)
+        for state in (states[0], states[1], states[1], states[1], states[2]):
+            wire.inject(Key.STATE, messages.encode(state))
+    finally:
+        stop.set()
+        thread.join(5)
+    reference = Compensator(CompensatorConfig.from_scenario(scenario),
+                            reference=Reference(scenario.reference.points, repeat=scenario.reference.repeat))
+    expected = [reference.step(s.t, s.position, s.velocity) for s in states]
+    assert [c.seq for c in commands] == [0, 1, 1, 1, 2]
+    assert [c.u for c in commands] == [expected[0], expected[1], expected[1], expected[1], expected[2]]
+    assert [m.seq for m in telemetry] == [0, 1, 2]  # one telemetry per sample
+    assert telemetry[-1].kc_hat == reference.kc_hat
+    assert loop.repeated_states == 2

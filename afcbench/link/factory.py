@@ -71,7 +71,7 @@ def loop_node_config(args: argparse.Namespace, *, listens: bool) -> Any:
 
     endpoint = getattr(args, "loop_endpoint", None)
     if endpoint is None:
-        return config_from_args(args, Mode.CLIENT)
+        return _lossless(args, config_from_args(args, Mode.CLIENT))
     if Transport(args.transport) is not Transport.ZENOH:
         raise ZenohConfigError("--loop-endpoint is the Zenoh loop's direct link: it needs --transport zenoh")
     validate_endpoint(endpoint, option="--loop-endpoint", listening=listens)
@@ -87,6 +87,25 @@ def loop_node_config(args: argparse.Namespace, *, listens: bool) -> Any:
         # Do not wait in open() for a controller that is not there yet: retry in the background.
         insert_option(config, "connect/timeout_ms", 500)
         insert_option(config, "connect/exit_on_failure", False)
+    return _lossless(args, config)
+
+
+LOSSLESS_WAIT_BEFORE_CLOSE_US = 60_000_000
+"""how long a ``--lossless`` process's blocked publisher waits before zenoh closes its link"""
+
+
+def _lossless(args: argparse.Namespace, config: Any) -> Any:
+    """With ``--lossless`` (lockstep), let a blocked publisher wait up to a minute before
+    zenoh closes its link (zenoh's default: 5 s). A frozen observer blocks the router, the
+    router blocks the loop's publishers; the router gives up on that observer after its
+    own 5 s and everything drains. With equal timeouts the loop's publishers could give up
+    on the router first and lose every observer's samples for a while (measured: 1,272
+    telemetry samples lost to a live observer beside a frozen recorder)."""
+    if getattr(args, "lossless", False):
+        from afcbench.zenoh_config import insert_option
+
+        insert_option(config, "transport/link/tx/queue/congestion_control/block/wait_before_close",
+                      LOSSLESS_WAIT_BEFORE_CLOSE_US)
     return config
 
 
