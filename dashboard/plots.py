@@ -10,8 +10,7 @@ viser's chart keeps the user's zoom by re-applying the x bounds *relative to the
 extent* after each update, and on a browser that draws slowly that bookkeeping drifts
 when the extent slides (the newest data ended up off the right edge). A fixed extent
 [-window, 0] cannot drift, so each chart keeps one extent for its life (a new window
-builds new charts); while less than a window of data exists, the oldest sample is
-repeated at -window.
+builds new charts), to the last bit (:func:`_pinned`).
 """
 
 from __future__ import annotations
@@ -47,10 +46,17 @@ _NO_TIME: dict[str, uplot.Scale] = {"x": {"time": False}}
 
 
 def _pinned(x: np.ndarray, span: float, *series: np.ndarray) -> tuple[np.ndarray, ...]:
-    """``(x, *series)`` reaching back to ``-span``: the first sample repeated there if needed."""
-    if x[0] <= -span:
-        return (x, *series)
-    return (np.concatenate(([-span], x)), *(np.concatenate((s[:1], s)) for s in series))
+    """``(x, *series)`` over exactly ``[-span, x[-1]]``: samples at or before ``-span``
+    are dropped, and the newest of them (else the first sample) is repeated at ``-span``.
+
+    The extent must be the same on every update, to the last bit: viser's chart re-applies
+    its x bounds whenever the data's extent changes, and a slow browser drifts doing it
+    (the curves slid off the chart, which then fitted its y axis to the one point left in
+    view). A sample a rounding error older than ``-span`` was enough to move the extent.
+    """
+    start = int(np.searchsorted(x, -span, side="right"))  # the first sample after -span
+    held = max(start - 1, 0)
+    return (np.concatenate(([-span], x[start:])), *(np.concatenate((s[held : held + 1], s[start:])) for s in series))
 
 
 def _hold(points: Sequence[StatsPoint], x: np.ndarray, field: str) -> np.ndarray:

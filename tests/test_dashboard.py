@@ -111,6 +111,27 @@ def test_reference_programme_rejects_nonsense() -> None:
         reference_programme(ReferenceKind.SINE, amplitude=1.0, speed=math.nan)
 
 
+def test_every_chart_update_has_exactly_the_same_x_extent() -> None:
+    """viser re-applies a chart's x bounds when the data's extent changes, and drifts doing
+    it on a slow browser: the extent must be [-window, 0] to the last bit, always."""
+    from dashboard.plots import _pinned
+
+    span = 10.0
+    cases = [np.array([-10.0 - 1e-12, -9.99, -5.0, 0.0]),  # a rounding error older than the window
+             np.array([-12.0, -10.0, -9.99, 0.0]),          # older samples, one exactly at -span
+             np.array([-3.0, -1.0, 0.0]),                   # less than a window of data
+             np.array([0.0])]
+    for x in cases:
+        values = np.arange(x.size, dtype=float)
+        pinned_x, pinned_values = _pinned(x, span, values)
+        assert pinned_x[0] == -span and pinned_x[-1] == 0.0 and np.all(np.diff(pinned_x) > 0)
+        inside = x > -span
+        assert np.array_equal(pinned_x[1:], x[inside]) and np.array_equal(pinned_values[1:], values[inside])
+        # at -span: the newest sample at or before it, else the first one
+        before = np.flatnonzero(~inside)
+        assert pinned_values[0] == (values[before[-1]] if before.size else values[0])
+
+
 def test_ring_window_and_decimation() -> None:
     ring = SignalRing(TRACE_COLUMNS, capacity=100)
     for i in range(250):
