@@ -130,9 +130,7 @@ class _Wire:
             raise ValueError(f"transport {end.transport!r} is not zenoh or can")
 
     def _open_zenoh(self, end: RoundTripEnd, *, answering: bool) -> Callable[[int], None]:
-        import zenoh
-
-        from afcbench.link.zenoh import loop_callback
+        from afcbench.link.zenoh import declare_loop_publisher, loop_callback
         from afcbench.zenoh_config import Mode, make_config, open_session
 
         if end.endpoint is None:
@@ -142,9 +140,7 @@ class _Wire:
         session = open_session(config)
         self._closers.append(session.close)
         sends, receives = (_KEY_PONG, _KEY_PING) if answering else (_KEY_PING, _KEY_PONG)
-        # As the loop's own publishers (afcbench.link.zenoh): express, drop, real-time priority.
-        publisher = session.declare_publisher(sends, express=True, congestion_control=zenoh.CongestionControl.DROP,
-                                              priority=zenoh.Priority.REAL_TIME)
+        publisher = declare_loop_publisher(session, sends)  # as the loop's own (drop: wall clock)
         on_message = self._on_message
         session.declare_subscriber(receives, loop_callback(
             lambda sample: on_message(int.from_bytes(sample.payload.to_bytes()[:_SEQ_BYTES], "little"))))

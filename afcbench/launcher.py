@@ -94,6 +94,20 @@ def choose_loop_endpoint(args: argparse.Namespace, *, via_router: bool) -> None:
         args.loop_endpoint = free_tcp_endpoint()
 
 
+def loop_process_words(args: argparse.Namespace) -> list[str]:
+    """The real-time and publishing options `up` gives the emulator and the controller (and
+    `bench loop` its own): ``--fifo`` as ``loop_fifo_priority`` decides, ``--cpu-dma-latency``
+    when asked, and ``--lossless`` in lockstep (a lockstep run is complete: observers get
+    every message, the loop waits for them)."""
+    fifo = loop_fifo_priority(getattr(args, "fifo", None), clock=args.clock)
+    words = ["--fifo", str(fifo)] if fifo is not None else []
+    if getattr(args, "cpu_dma_latency", None) is not None:
+        words += ["--cpu-dma-latency", str(args.cpu_dma_latency)]
+    if args.clock == "lockstep":
+        words.append("--lossless")
+    return words
+
+
 def tcp_address(endpoint: str) -> tuple[str, int]:
     body = endpoint.split("/", 1)[1]
     host, _, port = body.rpartition(":")
@@ -152,11 +166,7 @@ class Bench:
             recorder = ["record", *scenario_args, "--out", str(a.record), *common, *link_arguments(a)]
             children.append(Child("recorder", cli_command(*recorder), str(a.record)))
         fifo = loop_fifo_priority(getattr(a, "fifo", None), clock=a.clock)
-        realtime = ["--fifo", str(fifo)] if fifo is not None else []
-        if getattr(a, "cpu_dma_latency", None) is not None:
-            realtime += ["--cpu-dma-latency", str(a.cpu_dma_latency)]
-        if a.clock == "lockstep":  # a lockstep run is complete: observers get every message, the loop waits
-            realtime.append("--lossless")
+        realtime = loop_process_words(a)
         controller = ["controller", *scenario_args, *common, *link_arguments(a), "--telemetry-every", str(a.telemetry_every),
                       *realtime]
         loop = getattr(a, "loop_endpoint", None)

@@ -139,7 +139,7 @@ def in_own_namespace(argv: list[str], *, timeout_s: float) -> dict[str, Any]:
 
 
 def _measure(args: argparse.Namespace, *, link_words: list[str]) -> dict[str, Any]:
-    from afcbench.launcher import free_tcp_endpoint, wait_for_tcp
+    from afcbench.launcher import cli_command, free_tcp_endpoint, loop_process_words, wait_for_tcp
 
     endpoint = free_tcp_endpoint()
     Ts = 1.0 / args.rate
@@ -148,13 +148,10 @@ def _measure(args: argparse.Namespace, *, link_words: list[str]) -> dict[str, An
     overrides = ["--set", f"controller.Ts={Ts!r}", "--set", f"duration={1e6 if lockstep else args.duration + 5}"]
     scenario = [args.scenario, *overrides]
     fifo = loop_fifo_priority(args.fifo, clock=args.clock)
-    common = ["--bench", "benchloop", "--connect", endpoint, *link_words,
-              *(["--fifo", str(fifo)] if fifo is not None else []),
-              *(["--cpu-dma-latency", str(args.cpu_dma_latency)] if args.cpu_dma_latency is not None else []),
-              *(["--lossless"] if lockstep else [])]  # as `afcbench up` runs lockstep
+    common = ["--bench", "benchloop", "--connect", endpoint, *link_words, *loop_process_words(args)]  # as `up`
 
     def cli(*words: str) -> list[str]:
-        return [sys.executable, "-m", "afcbench.cli", "-q", *words]
+        return cli_command(*words, quiet=True)
 
     cpu_before = _children_cpu_s()
     with tempfile.TemporaryDirectory() as tmp:

@@ -48,6 +48,7 @@ __all__ = [
     "ZenohPlantLink",
     "congestion_control",
     "declare_alive",
+    "declare_loop_publisher",
     "list_alive",
     "loop_callback",
     "publish_time_ns",
@@ -65,6 +66,14 @@ def congestion_control(*, lossless: bool) -> zenoh.CongestionControl:
     """Block for slow subscribers (``lossless``: lockstep, where a run must be complete and
     may wait for them) or drop (the real-time default: a loop never waits for an observer)."""
     return zenoh.CongestionControl.BLOCK if lossless else zenoh.CongestionControl.DROP
+
+
+def declare_loop_publisher(session: zenoh.Session, key: str, *, lossless: bool = False) -> zenoh.Publisher:
+    """A publisher of the loop's keys: express (no batching), real-time priority, drop
+    congestion control unless ``lossless`` (:func:`congestion_control`)."""
+    return session.declare_publisher(key, encoding=_JSON, express=True,
+                                     congestion_control=congestion_control(lossless=lossless),
+                                     priority=zenoh.Priority.REAL_TIME)
 
 
 def loop_callback(function: Callable[[zenoh.Sample], None]) -> zenoh.handlers.Callback:
@@ -93,13 +102,7 @@ class _ZenohEnd:
     ) -> None:
         self._link = link
         try:
-            self.publisher = session.declare_publisher(
-                key_expr(bench, send),
-                encoding=_JSON,
-                express=True,
-                congestion_control=congestion_control(lossless=lossless),
-                priority=zenoh.Priority.REAL_TIME,
-            )
+            self.publisher = declare_loop_publisher(session, key_expr(bench, send), lossless=lossless)
             self.subscriber = session.declare_subscriber(key_expr(bench, receive), loop_callback(self._on_sample))
         except zenoh.ZError as err:
             raise TransportError(f"cannot declare {send.value}/{receive.value} on bench {bench}: {err}") from err
